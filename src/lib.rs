@@ -1,0 +1,18 @@
+//! air2: joint motion prediction for two interacting road users (AIR², Wu &
+//! Wu 2021), as a library shared by the gRPC service and the offline trainer.
+//!
+//! Everything both sides must agree on lives here, once: the scene model and
+//! its validation, the WOMD reader, the rasterizer and its geometry, and the
+//! ONNX Runtime loader. The trainer (`trainer/`) and the server (`air2 serve`)
+//! call the same functions, so what a model saw in training is what it sees
+//! in production.
+//!
+//! Data flows one way: bytes ([`tfrecord`], [`proto`]) -> a validated
+//! [`scene::Scene`] -> images ([`raster`]) -> the network ([`runtime`]).
+
+pub mod fixture;
+pub mod proto;
+pub mod raster;
+pub mod runtime;
+pub mod scene;
+pub mod tfrecord;
