@@ -68,7 +68,9 @@ fn compile_protos() {
 
 fn fetch_onnxruntime() -> Result<(), String> {
     let manifest = PathBuf::from(env::var("CARGO_MANIFEST_DIR").unwrap());
-    let dir = manifest.join(".ort").join(format!("onnxruntime-{ORT_VERSION}"));
+    let dir = manifest
+        .join(".ort")
+        .join(format!("onnxruntime-{ORT_VERSION}"));
     let lib = dir.join(format!("libonnxruntime.so.{ORT_VERSION}"));
     println!("cargo:rerun-if-changed={}", lib.display());
     println!("cargo:rerun-if-env-changed=AIR2_ORT_FETCH");
@@ -88,10 +90,22 @@ fn fetch_onnxruntime() -> Result<(), String> {
     result
 }
 
-fn download_and_extract(download: &Path, platform: &str, sha: &str, lib: &Path) -> Result<(), String> {
+fn download_and_extract(
+    download: &Path,
+    platform: &str,
+    sha: &str,
+    lib: &Path,
+) -> Result<(), String> {
     let python = env::var("PYTHON").unwrap_or_else(|_| "python3".into());
     let status = Command::new(&python)
-        .args(["-m", "pip", "download", "--quiet", "--no-deps", "--only-binary=:all:"])
+        .args([
+            "-m",
+            "pip",
+            "download",
+            "--quiet",
+            "--no-deps",
+            "--only-binary=:all:",
+        ])
         .args(["--platform", platform, "--python-version", "3.11"])
         .args(["--implementation", "cp", "--abi", "cp311"])
         .arg(format!("onnxruntime=={ORT_VERSION}"))
@@ -100,7 +114,9 @@ fn download_and_extract(download: &Path, platform: &str, sha: &str, lib: &Path) 
         .status()
         .map_err(|e| format!("running `{python} -m pip`: {e}"))?;
     if !status.success() {
-        return Err(format!("`{python} -m pip download onnxruntime=={ORT_VERSION}` failed: {status}"));
+        return Err(format!(
+            "`{python} -m pip download onnxruntime=={ORT_VERSION}` failed: {status}"
+        ));
     }
     let wheel = fs::read_dir(download)
         .map_err(|e| e.to_string())?
@@ -113,7 +129,9 @@ fn download_and_extract(download: &Path, platform: &str, sha: &str, lib: &Path) 
         return Err(format!("{}: sha256 {got}, expected {sha}", wheel.display()));
     }
     let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| e.to_string())?;
-    let mut member = zip.by_name(ORT_MEMBER).map_err(|e| format!("{ORT_MEMBER}: {e}"))?;
+    let mut member = zip
+        .by_name(ORT_MEMBER)
+        .map_err(|e| format!("{ORT_MEMBER}: {e}"))?;
     let mut data = Vec::with_capacity(member.size() as usize);
     member.read_to_end(&mut data).map_err(|e| e.to_string())?;
     // Write then rename, so a concurrent build never sees half a library.

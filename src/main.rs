@@ -1,1 +1,145 @@
-fn main(){}
+//! The `air2` binary. Until the gRPC service lands, its one job is `render`:
+//! drawing the network's input images of a recorded scenario, for people to
+//! check the rasterizer's conventions.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+
+use air2::raster::{RasterConfig, Rasterizer};
+use air2::scene::{Limits, Scene};
+use air2::tfrecord::RecordReader;
+
+#[derive(Parser)]
+#[command(name = "air2", version, about = "AIR² joint motion prediction")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write the network input images of agents of a WOMD scenario as PNG.
+    Render(RenderArgs),
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Mode {
+    /// AIR's input: the agent green, everyone else yellow.
+    Base,
+    /// AIR²'s "green" input: the agent and its partner green.
+    Green,
+    /// AIR²'s re-rasterized input: the base image plus the partner's future.
+    Rerasterized,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum OverlayFrom {
+    /// The partner's constant-velocity extrapolation (a stand-in until a
+    /// marginal model is given).
+    ConstantVelocity,
+    /// The partner's recorded future (must be valid at every step).
+    GroundTruth,
+}
+
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// TFRecord file of WOMD `Scenario`s (plain or GZIP).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Record index in the file.
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    /// Agent ids, comma-separated; default: the scenario's objects_of_interest.
+    #[arg(long, value_delimiter = ',')]
+    agents: Vec<i64>,
+    #[arg(long, value_enum, default_value = "base")]
+    mode: Mode,
+    /// Where the partner's future comes from in rerasterized mode.
+    #[arg(long, value_enum, default_value = "constant-velocity")]
+    overlay_from: OverlayFrom,
+    /// Output directory (created if missing).
+    #[arg(long, default_value = "out")]
+    out: PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    match Cli::parse().command {
+        Command::Render(args) => render(args),
+    }
+}
+
+fn render(args: RenderArgs) -> anyhow::Result<()> {
+    let record = RecordReader::open(&args.scenario)?
+        .nth(args.index)
+        .with_context(|| format!("{} has no record {}", args.scenario.display(), args.index))??;
+    let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")?;
+    let ids = if args.agents.is_empty() {
+        scene.objects_of_interest.clone()
+    } else {
+        args.agents.clone()
+    };
+    let agents = if args.mode == Mode::Base {
+        scene.resolve_targets(&ids, "--agents")?
+    } else {
+        scene.resolve_pair(&ids, "--agents")?.to_vec()
+    };
+    if agents.is_empty() {
+        bail!("no agents to render: pass --agents (the scenario has no objects_of_interest)");
+    }
+    let rasterizer = Rasterizer::new(RasterConfig::default())?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    for (k, &agent) in agents.iter().enumerate() {
+        let partner = (agents.len() == 2).then(|| agents[1 - k]);
+        let image = match args.mode {
+            Mode::Base => rasterizer.render(&scene, agent, None)?,
+            Mode::Green => rasterizer.render(&scene, agent, partner)?,
+            Mode::Rerasterized => {
+                let partner = partner.expect("a pair was resolved");
+                let future = match args.overlay_from {
+                    OverlayFrom::ConstantVelocity => {
+                        scene.current_state(partner).constant_velocity_future()
+                    }
+                    OverlayFrom::GroundTruth => {
+                        let f = scene.future(partner);
+                        if f.len() < air2::scene::FUTURE_STEPS || f.iter().any(|s| !s.valid) {
+                            bail!(
+                                "agent {} has no fully valid recorded future; use --overlay-from constant-velocity",
+                                scene.agents[partner].id
+                            );
+                        }
+                        f.iter().map(|s| [s.x, s.y]).collect()
+                    }
+                };
+                let base = rasterizer.render(&scene, agent, None)?;
+                rasterizer.overlay(&base, &scene, agent, &future)?
+            }
+        };
+        let mode = match args.mode {
+            Mode::Base => "base",
+            Mode::Green => "green",
+            Mode::Rerasterized => "rerasterized",
+        };
+        let name = format!(
+            "{}.{}.{mode}.png",
+            if scene.scenario_id.is_empty() {
+                "scene"
+            } else {
+                &scene.scenario_id
+            },
+            scene.agents[agent].id
+        );
+        let path = args.out.join(name);
+        std::fs::write(&path, image.to_png())
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("{}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,131 @@
+//! ONNX Runtime: finding the pinned shared library and creating the one
+//! process-wide environment that sessions are built from.
+//!
+//! `ort` is built with `load-dynamic`, so nothing is linked at build time; the
+//! library is loaded here, once. Where it is looked for, in order:
+//! 1. `ORT_DYLIB_PATH` (set for `cargo run`/`cargo test` by
+//!    `.cargo/config.toml`, or by the user to use their own build);
+//! 2. next to the executable, and in `../lib` from it (container layout);
+//! 3. `.ort/` of the source tree this binary was built from (build.rs
+//!    fetches the pinned PyPI wheel there).
+//!
+//! Every failure is an error that says what was tried and how to fix it.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ort::environment::Environment;
+use ort::session::Session;
+
+/// The ONNX Runtime version the project pins (the `onnxruntime` PyPI wheel).
+pub const ORT_VERSION: &str = "1.31.1";
+/// Environment variable that overrides where the library is loaded from.
+pub const DYLIB_ENV: &str = "ORT_DYLIB_PATH";
+const LIB_NAME: &str = "libonnxruntime.so.1.31.1";
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum RuntimeError {
+    #[error(
+        "ONNX Runtime {ORT_VERSION} not found (looked at: {tried}); build the project once with network access to PyPI \
+         (build.rs fetches it into .ort/), or set {DYLIB_ENV} to a {LIB_NAME}"
+    )]
+    NotFound { tried: String },
+    #[error("{DYLIB_ENV}={path}: no such file; point it at a {LIB_NAME} or unset it")]
+    EnvPathMissing { path: String },
+    #[error("loading ONNX Runtime from {path}: {reason}")]
+    Load { path: String, reason: String },
+    #[error("ONNX Runtime: {0}")]
+    Ort(String),
+}
+
+/// Finds the shared library without loading it.
+pub fn locate() -> Result<PathBuf, RuntimeError> {
+    if let Some(p) = std::env::var_os(DYLIB_ENV).filter(|p| !p.is_empty()) {
+        let p = PathBuf::from(p);
+        return if p.is_file() {
+            Ok(p)
+        } else {
+            Err(RuntimeError::EnvPathMissing {
+                path: p.display().to_string(),
+            })
+        };
+    }
+    let mut candidates = Vec::new();
+    if let Some(dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
+        candidates.push(dir.join(LIB_NAME));
+        candidates.push(dir.join("../lib").join(LIB_NAME));
+    }
+    candidates.push(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(".ort/onnxruntime-1.31.1")
+            .join(LIB_NAME),
+    );
+    candidates
+        .iter()
+        .find(|p| p.is_file())
+        .cloned()
+        .ok_or_else(|| RuntimeError::NotFound {
+            tried: candidates
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+        })
+}
+
+static ENVIRONMENT: OnceLock<Result<Environment, RuntimeError>> = OnceLock::new();
+
+/// The process-wide ONNX Runtime environment, loading the library on first
+/// use. Later calls return the same environment (or the same error).
+pub fn environment() -> Result<Environment, RuntimeError> {
+    ENVIRONMENT
+        .get_or_init(|| {
+            let path = locate()?;
+            let load_err = |reason: String| RuntimeError::Load {
+                path: path.display().to_string(),
+                reason,
+            };
+            let builder = ort::init_from(&path).map_err(|e| load_err(e.to_string()))?;
+            builder
+                .with_name("air2")
+                .build()
+                .map_err(|e| load_err(e.to_string()))
+        })
+        .clone()
+}
+
+/// Session options the service and the trainer set.
+#[derive(Clone, Debug)]
+pub struct SessionOptions {
+    /// Intra-op threads (ONNX Runtime's own pool for one session).
+    pub intra_threads: usize,
+    /// Whether idle intra-op threads spin; off avoids stealing cores from
+    /// the rest of the process when several sessions share few cores.
+    pub spinning: bool,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self {
+            intra_threads: 1,
+            spinning: false,
+        }
+    }
+}
+
+/// Builds a session from an in-memory ONNX model.
+pub fn session_from_memory(model: &[u8], opts: &SessionOptions) -> Result<Session, RuntimeError> {
+    let env = environment()?;
+    let err = |e: &dyn std::fmt::Display| RuntimeError::Ort(e.to_string());
+    Session::builder(&env)
+        .map_err(|e| err(&e))?
+        .with_intra_threads(opts.intra_threads)
+        .map_err(|e| err(&e))?
+        .with_intra_op_spinning(opts.spinning)
+        .map_err(|e| err(&e))?
+        .commit_from_memory(model)
+        .map_err(|e| err(&e))
+}

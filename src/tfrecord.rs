@@ -26,12 +26,27 @@ pub enum TfRecordError {
     Io { offset: u64, source: io::Error },
     #[error("record at byte {offset}: file ends inside the {part}")]
     Truncated { offset: u64, part: &'static str },
-    #[error("record at byte {offset}: {part} checksum mismatch (stored {stored:#010x}, computed {computed:#010x})")]
-    Checksum { offset: u64, part: &'static str, stored: u32, computed: u32 },
+    #[error(
+        "record at byte {offset}: {part} checksum mismatch (stored {stored:#010x}, computed {computed:#010x})"
+    )]
+    Checksum {
+        offset: u64,
+        part: &'static str,
+        stored: u32,
+        computed: u32,
+    },
     #[error("record at byte {offset}: length {length} exceeds the limit of {limit} bytes")]
-    TooLarge { offset: u64, length: u64, limit: u64 },
+    TooLarge {
+        offset: u64,
+        length: u64,
+        limit: u64,
+    },
     #[error("record {index} at byte {offset}: not a WOMD Scenario: {source}")]
-    Decode { index: usize, offset: u64, source: prost::DecodeError },
+    Decode {
+        index: usize,
+        offset: u64,
+        source: prost::DecodeError,
+    },
 }
 
 /// The masked CRC-32C TFRecord stores.
@@ -52,7 +67,10 @@ impl RecordReader<Box<dyn Read + Send>> {
     /// Opens a file, plain or GZIP-compressed.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, TfRecordError> {
         let path = path.as_ref();
-        let open_err = |source| TfRecordError::Open { path: path.display().to_string(), source };
+        let open_err = |source| TfRecordError::Open {
+            path: path.display().to_string(),
+            source,
+        };
         let mut file = BufReader::new(File::open(path).map_err(open_err)?);
         let gzip = {
             use io::BufRead;
@@ -70,7 +88,12 @@ impl RecordReader<Box<dyn Read + Send>> {
 
 impl<R: Read> RecordReader<R> {
     pub fn new(inner: R) -> Self {
-        Self { inner, offset: 0, max_record_bytes: DEFAULT_MAX_RECORD_BYTES, failed: false }
+        Self {
+            inner,
+            offset: 0,
+            max_record_bytes: DEFAULT_MAX_RECORD_BYTES,
+            failed: false,
+        }
     }
 
     pub fn with_max_record_bytes(mut self, limit: u64) -> Self {
@@ -86,19 +109,35 @@ impl<R: Read> RecordReader<R> {
     fn read_record(&mut self) -> Result<Option<Vec<u8>>, TfRecordError> {
         let offset = self.offset;
         let mut header = [0u8; 12];
-        match read_full(&mut self.inner, &mut header).map_err(|source| TfRecordError::Io { offset, source })? {
+        match read_full(&mut self.inner, &mut header)
+            .map_err(|source| TfRecordError::Io { offset, source })?
+        {
             0 => return Ok(None),
             12 => {}
-            _ => return Err(TfRecordError::Truncated { offset, part: "header" }),
+            _ => {
+                return Err(TfRecordError::Truncated {
+                    offset,
+                    part: "header",
+                });
+            }
         }
         let length = u64::from_le_bytes(header[..8].try_into().unwrap());
         let stored = u32::from_le_bytes(header[8..].try_into().unwrap());
         let computed = masked_crc32c(&header[..8]);
         if stored != computed {
-            return Err(TfRecordError::Checksum { offset, part: "length", stored, computed });
+            return Err(TfRecordError::Checksum {
+                offset,
+                part: "length",
+                stored,
+                computed,
+            });
         }
         if length > self.max_record_bytes {
-            return Err(TfRecordError::TooLarge { offset, length, limit: self.max_record_bytes });
+            return Err(TfRecordError::TooLarge {
+                offset,
+                length,
+                limit: self.max_record_bytes,
+            });
         }
         // `take` grows the buffer as bytes arrive instead of trusting `length`.
         let mut data = Vec::new();
@@ -107,16 +146,30 @@ impl<R: Read> RecordReader<R> {
             .read_to_end(&mut data)
             .map_err(|source| TfRecordError::Io { offset, source })?;
         if data.len() as u64 != length {
-            return Err(TfRecordError::Truncated { offset, part: "data" });
+            return Err(TfRecordError::Truncated {
+                offset,
+                part: "data",
+            });
         }
         let mut footer = [0u8; 4];
-        if read_full(&mut self.inner, &mut footer).map_err(|source| TfRecordError::Io { offset, source })? != 4 {
-            return Err(TfRecordError::Truncated { offset, part: "data checksum" });
+        if read_full(&mut self.inner, &mut footer)
+            .map_err(|source| TfRecordError::Io { offset, source })?
+            != 4
+        {
+            return Err(TfRecordError::Truncated {
+                offset,
+                part: "data checksum",
+            });
         }
         let stored = u32::from_le_bytes(footer);
         let computed = masked_crc32c(&data);
         if stored != computed {
-            return Err(TfRecordError::Checksum { offset, part: "data", stored, computed });
+            return Err(TfRecordError::Checksum {
+                offset,
+                part: "data",
+                stored,
+                computed,
+            });
         }
         self.offset += 16 + length;
         Ok(Some(data))
@@ -197,8 +250,12 @@ pub fn read_scenarios(path: impl AsRef<Path>) -> Result<Vec<Scenario>, TfRecordE
             None => return Ok(out),
             Some(Err(e)) => return Err(e),
             Some(Ok(bytes)) => {
-                let s = Scenario::decode(bytes.as_slice())
-                    .map_err(|source| TfRecordError::Decode { index: out.len(), offset, source })?;
+                let s =
+                    Scenario::decode(bytes.as_slice()).map_err(|source| TfRecordError::Decode {
+                        index: out.len(),
+                        offset,
+                        source,
+                    })?;
                 out.push(s);
             }
         }
@@ -225,7 +282,9 @@ mod tests {
     fn round_trips_records() {
         let bytes = two_records();
         assert_eq!(bytes.len(), 16 + 5 + 16);
-        let recs: Vec<_> = RecordReader::new(bytes.as_slice()).collect::<Result<_, _>>().unwrap();
+        let recs: Vec<_> = RecordReader::new(bytes.as_slice())
+            .collect::<Result<_, _>>()
+            .unwrap();
         assert_eq!(recs, vec![b"hello".to_vec(), vec![]]);
     }
 
@@ -233,14 +292,37 @@ mod tests {
     fn corrupt_data_names_the_record_offset() {
         let mut bytes = two_records();
         bytes[12] ^= 1; // first payload byte
-        let err = RecordReader::new(bytes.as_slice()).next().unwrap().unwrap_err();
-        assert!(matches!(err, TfRecordError::Checksum { offset: 0, part: "data", .. }), "{err}");
+        let err = RecordReader::new(bytes.as_slice())
+            .next()
+            .unwrap()
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                TfRecordError::Checksum {
+                    offset: 0,
+                    part: "data",
+                    ..
+                }
+            ),
+            "{err}"
+        );
         let mut bytes = two_records();
         bytes[21 + 3] ^= 1; // second record's length
         let mut r = RecordReader::new(bytes.as_slice());
         assert!(r.next().unwrap().is_ok());
         let err = r.next().unwrap().unwrap_err();
-        assert!(matches!(err, TfRecordError::Checksum { offset: 21, part: "length", .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                TfRecordError::Checksum {
+                    offset: 21,
+                    part: "length",
+                    ..
+                }
+            ),
+            "{err}"
+        );
         assert!(r.next().is_none(), "reader stops after an error");
     }
 
@@ -252,7 +334,10 @@ mod tests {
                 continue; // a clean record boundary
             }
             let res: Result<Vec<_>, _> = RecordReader::new(&bytes[..cut]).collect();
-            assert!(matches!(res, Err(TfRecordError::Truncated { .. })), "cut {cut}: {res:?}");
+            assert!(
+                matches!(res, Err(TfRecordError::Truncated { .. })),
+                "cut {cut}: {res:?}"
+            );
         }
     }
 
@@ -261,18 +346,30 @@ mod tests {
         let len = (u64::MAX / 2).to_le_bytes();
         let mut bytes = len.to_vec();
         bytes.extend(masked_crc32c(&len).to_le_bytes());
-        let err = RecordReader::new(bytes.as_slice()).next().unwrap().unwrap_err();
-        assert!(matches!(err, TfRecordError::TooLarge { offset: 0, .. }), "{err}");
+        let err = RecordReader::new(bytes.as_slice())
+            .next()
+            .unwrap()
+            .unwrap_err();
+        assert!(
+            matches!(err, TfRecordError::TooLarge { offset: 0, .. }),
+            "{err}"
+        );
     }
 
     #[test]
     fn reads_gzip_files() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("x.tfrecord.gz");
-        let mut gz = flate2::write::GzEncoder::new(File::create(&path).unwrap(), flate2::Compression::fast());
+        let mut gz = flate2::write::GzEncoder::new(
+            File::create(&path).unwrap(),
+            flate2::Compression::fast(),
+        );
         gz.write_all(&two_records()).unwrap();
         gz.finish().unwrap();
-        let recs: Vec<_> = RecordReader::open(&path).unwrap().collect::<Result<_, _>>().unwrap();
+        let recs: Vec<_> = RecordReader::open(&path)
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
         assert_eq!(recs.len(), 2);
         assert_eq!(recs[0], b"hello");
     }

@@ -21,7 +21,9 @@ pub const FUTURE_STEPS: usize = 80;
 pub const STEP_SECONDS: f64 = 0.1;
 
 /// Object types, numbered as WOMD's `Track.ObjectType`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentType {
     Vehicle = 1,
@@ -33,7 +35,11 @@ pub enum AgentType {
 
 impl AgentType {
     /// The three types the models predict, in head order.
-    pub const PREDICTED: [AgentType; 3] = [AgentType::Vehicle, AgentType::Pedestrian, AgentType::Cyclist];
+    pub const PREDICTED: [AgentType; 3] = [
+        AgentType::Vehicle,
+        AgentType::Pedestrian,
+        AgentType::Cyclist,
+    ];
 
     pub fn from_code(code: i32) -> Option<Self> {
         Some(match code {
@@ -78,11 +84,32 @@ pub struct State {
 }
 
 impl State {
-    pub const INVALID: State =
-        State { x: 0.0, y: 0.0, heading: 0.0, velocity_x: 0.0, velocity_y: 0.0, length: 0.0, width: 0.0, valid: false };
+    pub const INVALID: State = State {
+        x: 0.0,
+        y: 0.0,
+        heading: 0.0,
+        velocity_x: 0.0,
+        velocity_y: 0.0,
+        length: 0.0,
+        width: 0.0,
+        valid: false,
+    };
 
     pub fn speed(&self) -> f32 {
         self.velocity_x.hypot(self.velocity_y)
+    }
+
+    /// The next [`FUTURE_STEPS`] positions at constant velocity (t = 0.1 … 8.0 s).
+    pub fn constant_velocity_future(&self) -> Vec<[f64; 2]> {
+        (1..=FUTURE_STEPS)
+            .map(|i| {
+                let t = i as f64 * STEP_SECONDS;
+                [
+                    self.x + f64::from(self.velocity_x) * t,
+                    self.y + f64::from(self.velocity_y) * t,
+                ]
+            })
+            .collect()
     }
 }
 
@@ -129,7 +156,14 @@ pub enum RoadEdgeType {
 
 impl LaneType {
     pub fn from_code(code: i32) -> Option<Self> {
-        [Self::Undefined, Self::Freeway, Self::SurfaceStreet, Self::BikeLane].get(usize::try_from(code).ok()?).copied()
+        [
+            Self::Undefined,
+            Self::Freeway,
+            Self::SurfaceStreet,
+            Self::BikeLane,
+        ]
+        .get(usize::try_from(code).ok()?)
+        .copied()
     }
 }
 
@@ -153,7 +187,9 @@ impl RoadLineType {
 
 impl RoadEdgeType {
     pub fn from_code(code: i32) -> Option<Self> {
-        [Self::Unknown, Self::Boundary, Self::Median].get(usize::try_from(code).ok()?).copied()
+        [Self::Unknown, Self::Boundary, Self::Median]
+            .get(usize::try_from(code).ok()?)
+            .copied()
     }
 }
 
@@ -187,7 +223,12 @@ pub struct Bounds {
 
 impl Bounds {
     pub fn of(points: &[[f64; 2]]) -> Bounds {
-        let mut b = Bounds { min_x: f64::INFINITY, min_y: f64::INFINITY, max_x: f64::NEG_INFINITY, max_y: f64::NEG_INFINITY };
+        let mut b = Bounds {
+            min_x: f64::INFINITY,
+            min_y: f64::INFINITY,
+            max_x: f64::NEG_INFINITY,
+            max_y: f64::NEG_INFINITY,
+        };
         for &[x, y] in points {
             b.min_x = b.min_x.min(x);
             b.min_y = b.min_y.min(y);
@@ -198,7 +239,10 @@ impl Bounds {
     }
 
     pub fn intersects(&self, o: &Bounds) -> bool {
-        self.min_x <= o.max_x && o.min_x <= self.max_x && self.min_y <= o.max_y && o.min_y <= self.max_y
+        self.min_x <= o.max_x
+            && o.min_x <= self.max_x
+            && self.min_y <= o.max_y
+            && o.min_y <= self.max_y
     }
 }
 
@@ -214,7 +258,12 @@ pub struct MapFeature {
 impl MapFeature {
     pub fn new(id: i64, kind: FeatureKind, points: Vec<[f64; 2]>) -> Self {
         let bounds = Bounds::of(&points);
-        Self { id, kind, points, bounds }
+        Self {
+            id,
+            kind,
+            points,
+            bounds,
+        }
     }
 }
 
@@ -281,7 +330,11 @@ impl Scene {
 
     /// The agent's state at the current time.
     pub fn current_state(&self, agent: usize) -> State {
-        self.agents[agent].states.get(self.current_index).copied().unwrap_or(State::INVALID)
+        self.agents[agent]
+            .states
+            .get(self.current_index)
+            .copied()
+            .unwrap_or(State::INVALID)
     }
 
     /// The 11 history states (oldest first, last = now); steps before the
@@ -289,7 +342,11 @@ impl Scene {
     pub fn history(&self, agent: usize) -> [State; HISTORY_STEPS] {
         let states = &self.agents[agent].states;
         std::array::from_fn(|i| {
-            (self.current_index + i + 1).checked_sub(HISTORY_STEPS).and_then(|t| states.get(t)).copied().unwrap_or(State::INVALID)
+            (self.current_index + i + 1)
+                .checked_sub(HISTORY_STEPS)
+                .and_then(|t| states.get(t))
+                .copied()
+                .unwrap_or(State::INVALID)
         })
     }
 
@@ -308,15 +365,28 @@ impl Scene {
         for (i, &id) in ids.iter().enumerate() {
             let at = || format!("{field}[{i}]");
             if let Some(j) = ids[..i].iter().position(|&o| o == id) {
-                return Err(SceneError::invalid(at(), format!("agent {id} is already named by {field}[{j}]")));
+                return Err(SceneError::invalid(
+                    at(),
+                    format!("agent {id} is already named by {field}[{j}]"),
+                ));
             }
-            let idx = self.agent_index(id).ok_or_else(|| SceneError::invalid(at(), format!("no agent with id {id} in the scene")))?;
+            let idx = self.agent_index(id).ok_or_else(|| {
+                SceneError::invalid(at(), format!("no agent with id {id} in the scene"))
+            })?;
             let agent = &self.agents[idx];
             if !agent.agent_type.is_predicted() {
-                return Err(SceneError::invalid(at(), format!("agent {id} is of type other; only vehicles, pedestrians and cyclists are predicted")));
+                return Err(SceneError::invalid(
+                    at(),
+                    format!(
+                        "agent {id} is of type other; only vehicles, pedestrians and cyclists are predicted"
+                    ),
+                ));
             }
             if !self.current_state(idx).valid {
-                return Err(SceneError::invalid(at(), format!("agent {id} has no valid state at the current time")));
+                return Err(SceneError::invalid(
+                    at(),
+                    format!("agent {id} has no valid state at the current time"),
+                ));
             }
             out.push(idx);
         }
@@ -326,7 +396,10 @@ impl Scene {
     /// Resolves the interacting pair: exactly two distinct predictable agents.
     pub fn resolve_pair(&self, ids: &[i64], field: &str) -> Result<[usize; 2], SceneError> {
         if ids.len() != 2 {
-            return Err(SceneError::invalid(field, format!("must name exactly 2 agents, got {}", ids.len())));
+            return Err(SceneError::invalid(
+                field,
+                format!("must name exactly 2 agents, got {}", ids.len()),
+            ));
         }
         let v = self.resolve_targets(ids, field)?;
         Ok([v[0], v[1]])
@@ -351,8 +424,15 @@ mod tests {
     fn wrap_angle_lands_in_range() {
         for a in [-100.0f32, -7.0, -3.2, 0.0, 3.0, 3.2, 6.3, 1000.0] {
             let w = wrap_angle(a);
-            assert!(w > -std::f32::consts::PI - 1e-6 && w <= std::f32::consts::PI, "{a} -> {w}");
-            assert!(((a - w) / std::f32::consts::TAU).fract().abs() < 1e-3 || ((a - w) / std::f32::consts::TAU).fract().abs() > 0.999, "{a} -> {w}");
+            assert!(
+                w > -std::f32::consts::PI - 1e-6 && w <= std::f32::consts::PI,
+                "{a} -> {w}"
+            );
+            assert!(
+                ((a - w) / std::f32::consts::TAU).fract().abs() < 1e-3
+                    || ((a - w) / std::f32::consts::TAU).fract().abs() > 0.999,
+                "{a} -> {w}"
+            );
         }
         assert_eq!(wrap_angle(1.0), 1.0);
     }

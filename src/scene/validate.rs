@@ -48,26 +48,47 @@ pub enum SceneError {
     #[error("{field}: {reason}")]
     Invalid { field: String, reason: String },
     #[error("{field}: {count} exceeds the limit of {limit}")]
-    TooMany { field: String, count: usize, limit: usize },
+    TooMany {
+        field: String,
+        count: usize,
+        limit: usize,
+    },
     #[error("{field}: not a valid serialized WOMD Scenario: {reason}")]
     Decode { field: String, reason: String },
 }
 
 impl SceneError {
     pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self::Invalid { field: field.into(), reason: reason.into() }
+        Self::Invalid {
+            field: field.into(),
+            reason: reason.into(),
+        }
     }
 
     /// The request field the error is about.
     pub fn field(&self) -> &str {
         match self {
-            Self::Invalid { field, .. } | Self::TooMany { field, .. } | Self::Decode { field, .. } => field,
+            Self::Invalid { field, .. }
+            | Self::TooMany { field, .. }
+            | Self::Decode { field, .. } => field,
         }
     }
 }
 
-pub(crate) fn check_count(field: impl FnOnce() -> String, count: usize, limit: usize) -> Result<(), SceneError> {
-    if count > limit { Err(SceneError::TooMany { field: field(), count, limit }) } else { Ok(()) }
+pub(crate) fn check_count(
+    field: impl FnOnce() -> String,
+    count: usize,
+    limit: usize,
+) -> Result<(), SceneError> {
+    if count > limit {
+        Err(SceneError::TooMany {
+            field: field(),
+            count,
+            limit,
+        })
+    } else {
+        Ok(())
+    }
 }
 
 /// Names of a state's fields in the wire format being converted.
@@ -83,7 +104,12 @@ pub(crate) struct StateFieldNames {
 
 /// Checks a valid state; invalid states are not looked at (they may hold
 /// anything).
-pub(crate) fn check_state(s: &State, limits: &Limits, names: &StateFieldNames, at: &dyn Fn() -> String) -> Result<(), SceneError> {
+pub(crate) fn check_state(
+    s: &State,
+    limits: &Limits,
+    names: &StateFieldNames,
+    at: &dyn Fn() -> String,
+) -> Result<(), SceneError> {
     if !s.valid {
         return Ok(());
     }
@@ -91,18 +117,32 @@ pub(crate) fn check_state(s: &State, limits: &Limits, names: &StateFieldNames, a
     for (name, v) in [(names.x, s.x), (names.y, s.y)] {
         check_coordinate(v, limits).map_err(|r| err(name, r))?;
     }
-    let finite = [(names.heading, s.heading), (names.velocity_x, s.velocity_x), (names.velocity_y, s.velocity_y)];
+    let finite = [
+        (names.heading, s.heading),
+        (names.velocity_x, s.velocity_x),
+        (names.velocity_y, s.velocity_y),
+    ];
     for (name, v) in finite {
         if !v.is_finite() {
             return Err(err(name, format!("not finite ({v})")));
         }
     }
     if s.speed() > limits.max_speed {
-        return Err(err(names.velocity_x, format!("speed {} m/s exceeds the limit of {} m/s", s.speed(), limits.max_speed)));
+        return Err(err(
+            names.velocity_x,
+            format!(
+                "speed {} m/s exceeds the limit of {} m/s",
+                s.speed(),
+                limits.max_speed
+            ),
+        ));
     }
     for (name, v) in [(names.length, s.length), (names.width, s.width)] {
         if !(v.is_finite() && v > 0.0 && v <= limits.max_box_size) {
-            return Err(err(name, format!("box size {v} m is not in (0, {}]", limits.max_box_size)));
+            return Err(err(
+                name,
+                format!("box size {v} m is not in (0, {}]", limits.max_box_size),
+            ));
         }
     }
     Ok(())
@@ -112,7 +152,10 @@ pub(crate) fn check_coordinate(v: f64, limits: &Limits) -> Result<(), String> {
     if !v.is_finite() {
         Err(format!("not finite ({v})"))
     } else if v.abs() > limits.max_abs_coordinate {
-        Err(format!("|{v}| exceeds the limit of {} m", limits.max_abs_coordinate))
+        Err(format!(
+            "|{v}| exceeds the limit of {} m",
+            limits.max_abs_coordinate
+        ))
     } else {
         Ok(())
     }
@@ -124,11 +167,17 @@ pub(crate) fn check_agents(agents: &[super::Agent], field: &str) -> Result<(), S
     let mut sdc = None;
     for (i, a) in agents.iter().enumerate() {
         if let Some(j) = seen.insert(a.id, i) {
-            return Err(SceneError::invalid(format!("{field}[{i}].id"), format!("duplicate id {} (also {field}[{j}])", a.id)));
+            return Err(SceneError::invalid(
+                format!("{field}[{i}].id"),
+                format!("duplicate id {} (also {field}[{j}])", a.id),
+            ));
         }
         if a.is_sdc {
             if let Some(j) = sdc {
-                return Err(SceneError::invalid(format!("{field}[{i}].is_sdc"), format!("only one agent may be the SDC ({field}[{j}] is too)")));
+                return Err(SceneError::invalid(
+                    format!("{field}[{i}].is_sdc"),
+                    format!("only one agent may be the SDC ({field}[{j}] is too)"),
+                ));
             }
             sdc = Some(i);
         }
@@ -137,11 +186,17 @@ pub(crate) fn check_agents(agents: &[super::Agent], field: &str) -> Result<(), S
 }
 
 /// Checks unique map feature ids.
-pub(crate) fn check_feature_ids(features: &[super::MapFeature], field: &str) -> Result<(), SceneError> {
+pub(crate) fn check_feature_ids(
+    features: &[super::MapFeature],
+    field: &str,
+) -> Result<(), SceneError> {
     let mut seen = std::collections::HashMap::with_capacity(features.len());
     for (i, f) in features.iter().enumerate() {
         if let Some(j) = seen.insert(f.id, i) {
-            return Err(SceneError::invalid(format!("{field}[{i}].id"), format!("duplicate id {} (also {field}[{j}])", f.id)));
+            return Err(SceneError::invalid(
+                format!("{field}[{i}].id"),
+                format!("duplicate id {} (also {field}[{j}])", f.id),
+            ));
         }
     }
     Ok(())

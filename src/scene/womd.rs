@@ -8,10 +8,12 @@
 
 use prost::Message;
 
-use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
+use super::validate::{
+    StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state,
+};
 use super::{
-    Agent, AgentType, FeatureKind, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene, SceneError, Signal,
-    SignalState, State, wrap_angle,
+    Agent, AgentType, FeatureKind, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene,
+    SceneError, Signal, SignalState, State, wrap_angle,
 };
 use crate::proto::waymo::{self, map_feature::FeatureData};
 
@@ -27,33 +29,67 @@ const NAMES: StateFieldNames = StateFieldNames {
 
 impl Scene {
     /// Decodes and converts one serialized `Scenario` (a TFRecord payload).
-    pub fn from_womd_bytes(bytes: &[u8], limits: &Limits, field: &str) -> Result<Scene, SceneError> {
-        let scenario = waymo::Scenario::decode(bytes).map_err(|e| SceneError::Decode { field: field.into(), reason: e.to_string() })?;
+    pub fn from_womd_bytes(
+        bytes: &[u8],
+        limits: &Limits,
+        field: &str,
+    ) -> Result<Scene, SceneError> {
+        let scenario = waymo::Scenario::decode(bytes).map_err(|e| SceneError::Decode {
+            field: field.into(),
+            reason: e.to_string(),
+        })?;
         Scene::from_womd(&scenario, limits, field)
     }
 
     /// Converts a decoded `Scenario`; `field` prefixes error paths.
-    pub fn from_womd(s: &waymo::Scenario, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
-        check_count(|| format!("{field}.tracks"), s.tracks.len(), limits.max_agents)?;
-        check_count(|| format!("{field}.map_features"), s.map_features.len(), limits.max_map_features)?;
+    pub fn from_womd(
+        s: &waymo::Scenario,
+        limits: &Limits,
+        field: &str,
+    ) -> Result<Scene, SceneError> {
+        check_count(
+            || format!("{field}.tracks"),
+            s.tracks.len(),
+            limits.max_agents,
+        )?;
+        check_count(
+            || format!("{field}.map_features"),
+            s.map_features.len(),
+            limits.max_map_features,
+        )?;
         let steps = s.tracks.iter().map(|t| t.states.len()).max().unwrap_or(0);
         let current = s.current_time_index.unwrap_or(0);
         let current_index = usize::try_from(current)
             .ok()
             .filter(|&c| c < steps.max(1))
-            .ok_or_else(|| SceneError::invalid(format!("{field}.current_time_index"), format!("{current} is not an index of the tracks' states (0..{steps})")))?;
+            .ok_or_else(|| {
+                SceneError::invalid(
+                    format!("{field}.current_time_index"),
+                    format!("{current} is not an index of the tracks' states (0..{steps})"),
+                )
+            })?;
 
         let sdc = match s.sdc_track_index {
             Some(i) if usize::try_from(i).ok().is_none_or(|i| i >= s.tracks.len()) => {
-                return Err(SceneError::invalid(format!("{field}.sdc_track_index"), format!("{i} is not an index of tracks (0..{})", s.tracks.len())));
+                return Err(SceneError::invalid(
+                    format!("{field}.sdc_track_index"),
+                    format!("{i} is not an index of tracks (0..{})", s.tracks.len()),
+                ));
             }
             i => i.map(|i| i as usize),
         };
 
         let mut agents = Vec::with_capacity(s.tracks.len());
         for (ti, t) in s.tracks.iter().enumerate() {
-            check_count(|| format!("{field}.tracks[{ti}].states"), t.states.len(), limits.max_steps)?;
-            let agent_type = t.object_type.and_then(AgentType::from_code).unwrap_or(AgentType::Other);
+            check_count(
+                || format!("{field}.tracks[{ti}].states"),
+                t.states.len(),
+                limits.max_steps,
+            )?;
+            let agent_type = t
+                .object_type
+                .and_then(AgentType::from_code)
+                .unwrap_or(AgentType::Other);
             let mut states = Vec::with_capacity(t.states.len());
             for (si, o) in t.states.iter().enumerate() {
                 let st = State {
@@ -66,10 +102,20 @@ impl Scene {
                     width: o.width.unwrap_or(0.0),
                     valid: o.valid.unwrap_or(false),
                 };
-                check_state(&st, limits, &NAMES, &|| format!("{field}.tracks[{ti}].states[{si}]"))?;
-                states.push(State { heading: wrap_angle(st.heading), ..st });
+                check_state(&st, limits, &NAMES, &|| {
+                    format!("{field}.tracks[{ti}].states[{si}]")
+                })?;
+                states.push(State {
+                    heading: wrap_angle(st.heading),
+                    ..st
+                });
             }
-            agents.push(Agent { id: i64::from(t.id.unwrap_or(0)), agent_type, is_sdc: sdc == Some(ti), states });
+            agents.push(Agent {
+                id: i64::from(t.id.unwrap_or(0)),
+                agent_type,
+                is_sdc: sdc == Some(ti),
+                states,
+            });
         }
         check_agents(&agents, &format!("{field}.tracks"))?;
 
@@ -79,34 +125,64 @@ impl Scene {
             let at = |what: &str| format!("{field}.map_features[{fi}].{what}");
             let (kind, points, what): (_, Vec<&waymo::MapPoint>, _) = match &f.feature_data {
                 Some(FeatureData::Lane(l)) => (
-                    FeatureKind::Lane(LaneType::from_code(l.r#type.unwrap_or(0)).unwrap_or(LaneType::Undefined)),
+                    FeatureKind::Lane(
+                        LaneType::from_code(l.r#type.unwrap_or(0)).unwrap_or(LaneType::Undefined),
+                    ),
                     l.polyline.iter().collect(),
                     "lane.polyline",
                 ),
                 Some(FeatureData::RoadLine(l)) => (
-                    FeatureKind::RoadLine(RoadLineType::from_code(l.r#type.unwrap_or(0)).unwrap_or(RoadLineType::Unknown)),
+                    FeatureKind::RoadLine(
+                        RoadLineType::from_code(l.r#type.unwrap_or(0))
+                            .unwrap_or(RoadLineType::Unknown),
+                    ),
                     l.polyline.iter().collect(),
                     "road_line.polyline",
                 ),
                 Some(FeatureData::RoadEdge(l)) => (
-                    FeatureKind::RoadEdge(RoadEdgeType::from_code(l.r#type.unwrap_or(0)).unwrap_or(RoadEdgeType::Unknown)),
+                    FeatureKind::RoadEdge(
+                        RoadEdgeType::from_code(l.r#type.unwrap_or(0))
+                            .unwrap_or(RoadEdgeType::Unknown),
+                    ),
                     l.polyline.iter().collect(),
                     "road_edge.polyline",
                 ),
-                Some(FeatureData::StopSign(p)) => (FeatureKind::StopSign, p.position.iter().collect(), "stop_sign.position"),
-                Some(FeatureData::Crosswalk(p)) => (FeatureKind::Crosswalk, p.polygon.iter().collect(), "crosswalk.polygon"),
-                Some(FeatureData::SpeedBump(p)) => (FeatureKind::SpeedBump, p.polygon.iter().collect(), "speed_bump.polygon"),
-                Some(FeatureData::Driveway(p)) => (FeatureKind::Driveway, p.polygon.iter().collect(), "driveway.polygon"),
+                Some(FeatureData::StopSign(p)) => (
+                    FeatureKind::StopSign,
+                    p.position.iter().collect(),
+                    "stop_sign.position",
+                ),
+                Some(FeatureData::Crosswalk(p)) => (
+                    FeatureKind::Crosswalk,
+                    p.polygon.iter().collect(),
+                    "crosswalk.polygon",
+                ),
+                Some(FeatureData::SpeedBump(p)) => (
+                    FeatureKind::SpeedBump,
+                    p.polygon.iter().collect(),
+                    "speed_bump.polygon",
+                ),
+                Some(FeatureData::Driveway(p)) => (
+                    FeatureKind::Driveway,
+                    p.polygon.iter().collect(),
+                    "driveway.polygon",
+                ),
                 // A feature with no data draws nothing; skipping it is harmless.
                 None => continue,
             };
             total_points += points.len();
-            check_count(|| format!("{field}.map_features (points in all)"), total_points, limits.max_map_points)?;
+            check_count(
+                || format!("{field}.map_features (points in all)"),
+                total_points,
+                limits.max_map_points,
+            )?;
             let mut pts = Vec::with_capacity(points.len());
             for (pi, p) in points.iter().enumerate() {
                 let (x, y) = (p.x.unwrap_or(0.0), p.y.unwrap_or(0.0));
-                check_coordinate(x, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].x", at(what)), r))?;
-                check_coordinate(y, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].y", at(what)), r))?;
+                check_coordinate(x, limits)
+                    .map_err(|r| SceneError::invalid(format!("{}[{pi}].x", at(what)), r))?;
+                check_coordinate(y, limits)
+                    .map_err(|r| SceneError::invalid(format!("{}[{pi}].y", at(what)), r))?;
                 pts.push([x, y]);
             }
             if pts.is_empty() {
@@ -118,19 +194,35 @@ impl Scene {
 
         let mut signals = Vec::new();
         if let Some(dms) = s.dynamic_map_states.get(current_index) {
-            check_count(|| format!("{field}.dynamic_map_states[{current_index}].lane_states"), dms.lane_states.len(), limits.max_signals)?;
+            check_count(
+                || format!("{field}.dynamic_map_states[{current_index}].lane_states"),
+                dms.lane_states.len(),
+                limits.max_signals,
+            )?;
             for ls in &dms.lane_states {
-                let state = ls.state.and_then(SignalState::from_code).unwrap_or(SignalState::Unknown);
-                signals.push(Signal { lane_id: ls.lane.unwrap_or(0), state });
+                let state = ls
+                    .state
+                    .and_then(SignalState::from_code)
+                    .unwrap_or(SignalState::Unknown);
+                signals.push(Signal {
+                    lane_id: ls.lane.unwrap_or(0),
+                    state,
+                });
             }
         }
 
         let mut tracks_to_predict = Vec::with_capacity(s.tracks_to_predict.len());
         for (i, r) in s.tracks_to_predict.iter().enumerate() {
             let ti = r.track_index.unwrap_or(0);
-            let agent = usize::try_from(ti).ok().and_then(|t| agents.get(t)).ok_or_else(|| {
-                SceneError::invalid(format!("{field}.tracks_to_predict[{i}].track_index"), format!("{ti} is not an index of tracks (0..{})", agents.len()))
-            })?;
+            let agent = usize::try_from(ti)
+                .ok()
+                .and_then(|t| agents.get(t))
+                .ok_or_else(|| {
+                    SceneError::invalid(
+                        format!("{field}.tracks_to_predict[{i}].track_index"),
+                        format!("{ti} is not an index of tracks (0..{})", agents.len()),
+                    )
+                })?;
             tracks_to_predict.push(agent.id);
         }
 
@@ -140,7 +232,11 @@ impl Scene {
             agents,
             map_features,
             signals,
-            objects_of_interest: s.objects_of_interest.iter().map(|&i| i64::from(i)).collect(),
+            objects_of_interest: s
+                .objects_of_interest
+                .iter()
+                .map(|&i| i64::from(i))
+                .collect(),
             tracks_to_predict,
         })
     }
