@@ -68,9 +68,7 @@ fn compile_protos() {
 
 fn fetch_onnxruntime() -> Result<(), String> {
     let manifest = PathBuf::from(env::var("CARGO_MANIFEST_DIR").unwrap());
-    let dir = manifest
-        .join(".ort")
-        .join(format!("onnxruntime-{ORT_VERSION}"));
+    let dir = manifest.join(".ort").join(format!("onnxruntime-{ORT_VERSION}"));
     let lib = dir.join(format!("libonnxruntime.so.{ORT_VERSION}"));
     println!("cargo:rerun-if-changed={}", lib.display());
     println!("cargo:rerun-if-env-changed=AIR2_ORT_FETCH");
@@ -90,22 +88,10 @@ fn fetch_onnxruntime() -> Result<(), String> {
     result
 }
 
-fn download_and_extract(
-    download: &Path,
-    platform: &str,
-    sha: &str,
-    lib: &Path,
-) -> Result<(), String> {
+fn download_and_extract(download: &Path, platform: &str, sha: &str, lib: &Path) -> Result<(), String> {
     let python = env::var("PYTHON").unwrap_or_else(|_| "python3".into());
     let status = Command::new(&python)
-        .args([
-            "-m",
-            "pip",
-            "download",
-            "--quiet",
-            "--no-deps",
-            "--only-binary=:all:",
-        ])
+        .args(["-m", "pip", "download", "--quiet", "--no-deps", "--only-binary=:all:"])
         .args(["--platform", platform, "--python-version", "3.11"])
         .args(["--implementation", "cp", "--abi", "cp311"])
         .arg(format!("onnxruntime=={ORT_VERSION}"))
@@ -129,9 +115,7 @@ fn download_and_extract(
         return Err(format!("{}: sha256 {got}, expected {sha}", wheel.display()));
     }
     let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| e.to_string())?;
-    let mut member = zip
-        .by_name(ORT_MEMBER)
-        .map_err(|e| format!("{ORT_MEMBER}: {e}"))?;
+    let mut member = zip.by_name(ORT_MEMBER).map_err(|e| format!("{ORT_MEMBER}: {e}"))?;
     let mut data = Vec::with_capacity(member.size() as usize);
     member.read_to_end(&mut data).map_err(|e| e.to_string())?;
     // Write then rename, so a concurrent build never sees half a library.

@@ -11,9 +11,8 @@
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use crate::proto::waymo::{
-    self, Crosswalk, Driveway, DynamicMapState, LaneCenter, MapFeature, MapPoint, ObjectState,
-    RequiredPrediction, RoadEdge, RoadLine, Scenario, SpeedBump, StopSign, Track,
-    TrafficSignalLaneState, map_feature::FeatureData,
+    self, Crosswalk, Driveway, DynamicMapState, LaneCenter, MapFeature, MapPoint, ObjectState, RequiredPrediction,
+    RoadEdge, RoadLine, Scenario, SpeedBump, StopSign, Track, TrafficSignalLaneState, map_feature::FeatureData,
 };
 
 /// What to generate.
@@ -137,12 +136,7 @@ impl Builder {
         corners.iter().map(|&(x, y)| self.point(x, y)).collect()
     }
 
-    fn lane(
-        &mut self,
-        polyline: Vec<MapPoint>,
-        lane_type: waymo::lane_center::LaneType,
-        interpolating: bool,
-    ) -> i64 {
+    fn lane(&mut self, polyline: Vec<MapPoint>, lane_type: waymo::lane_center::LaneType, interpolating: bool) -> i64 {
         self.add(FeatureData::Lane(LaneCenter {
             speed_limit_mph: Some(if lane_type == waymo::lane_center::LaneType::TypeBikeLane {
                 15.0
@@ -222,10 +216,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                 let back = b.line(at(to, LANE_W / 2.0), at(from, LANE_W / 2.0));
                 b.lane(fwd, LT::TypeSurfaceStreet, false);
                 b.lane(back, LT::TypeSurfaceStreet, false);
-                b.road_line(
-                    b.line(at(from, 0.0), at(to, 0.0)),
-                    RL::TypeSolidDoubleYellow,
-                );
+                b.road_line(b.line(at(from, 0.0), at(to, 0.0)), RL::TypeSolidDoubleYellow);
                 let edge = LANE_W + if axis == 0 && k == 0 { 1.8 } else { 0.6 };
                 if axis == 0 && k == 0 {
                     b.lane(
@@ -233,10 +224,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                         LT::TypeBikeLane,
                         false,
                     );
-                    b.road_line(
-                        b.line(at(from, -LANE_W), at(to, -LANE_W)),
-                        RL::TypeSolidSingleWhite,
-                    );
+                    b.road_line(b.line(at(from, -LANE_W), at(to, -LANE_W)), RL::TypeSolidSingleWhite);
                 }
                 b.road_edge(b.line(at(from, -edge), at(to, -edge)));
                 b.road_edge(b.line(at(from, edge), at(to, edge)));
@@ -264,10 +252,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                     polygon: b.polygon(&corners),
                 }));
                 // Arriving on this leg: the lane at -LANE_W/2 heading inwards.
-                let entry = (
-                    cx + c * BOX + s * LANE_W / 2.0,
-                    cy + s * BOX - c * LANE_W / 2.0,
-                );
+                let entry = (cx + c * BOX + s * LANE_W / 2.0, cy + s * BOX - c * LANE_W / 2.0);
                 for turn in 0..3 {
                     // 0 straight, 1 left, 2 right (exit legs relative to entry).
                     let exit_leg = match turn {
@@ -276,10 +261,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                         _ => a + FRAC_PI_2,
                     };
                     let (ec, es) = (exit_leg.cos(), exit_leg.sin());
-                    let exit = (
-                        cx + ec * BOX - es * LANE_W / 2.0,
-                        cy + es * BOX + ec * LANE_W / 2.0,
-                    );
+                    let exit = (cx + ec * BOX - es * LANE_W / 2.0, cy + es * BOX + ec * LANE_W / 2.0);
                     let poly = if turn == 0 {
                         b.line(entry, exit)
                     } else {
@@ -308,12 +290,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
         position: Some(stop_at),
     }));
     b.add(FeatureData::SpeedBump(SpeedBump {
-        polygon: b.polygon(&[
-            (-40.0, -LANE_W),
-            (-39.0, -LANE_W),
-            (-39.0, LANE_W),
-            (-40.0, LANE_W),
-        ]),
+        polygon: b.polygon(&[(-40.0, -LANE_W), (-39.0, -LANE_W), (-39.0, LANE_W), (-40.0, LANE_W)]),
     }));
     b.add(FeatureData::Driveway(Driveway {
         polygon: b.polygon(&[
@@ -334,9 +311,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                     let state = match (parity, turn, t) {
                         (_, 1, _) => waymo::traffic_signal_lane_state::State::LaneStateUnknown,
                         (0, _, t) if t < 50 => waymo::traffic_signal_lane_state::State::LaneStateGo,
-                        (0, _, t) if t < 80 => {
-                            waymo::traffic_signal_lane_state::State::LaneStateCaution
-                        }
+                        (0, _, t) if t < 80 => waymo::traffic_signal_lane_state::State::LaneStateCaution,
                         _ => waymo::traffic_signal_lane_state::State::LaneStateStop,
                     };
                     TrafficSignalLaneState {
@@ -387,9 +362,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                 rng.range(4.0, 14.0),
                 (rng.range(4.0, 5.5), rng.range(1.8, 2.1)),
             ),
-            waymo::track::ObjectType::TypePedestrian => {
-                (LANE_W + 2.5, rng.range(0.0, 1.6), (0.8, 0.8))
-            }
+            waymo::track::ObjectType::TypePedestrian => (LANE_W + 2.5, rng.range(0.0, 1.6), (0.8, 0.8)),
             _ => (LANE_W + 0.9, rng.range(3.0, 6.0), (1.8, 0.7)),
         };
         let side = if forward { -off } else { off };
@@ -397,10 +370,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
         let (start, dir) = if axis == 0 {
             ((along, across + side), if forward { 0.0 } else { PI })
         } else {
-            (
-                (across - side, along),
-                if forward { FRAC_PI_2 } else { -FRAC_PI_2 },
-            )
+            ((across - side, along), if forward { FRAC_PI_2 } else { -FRAC_PI_2 })
         };
         paths.push((kind, Path { start, dir, speed }, size));
     }
@@ -455,10 +425,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
     }
 
     Scenario {
-        scenario_id: Some(format!(
-            "{:016x}",
-            spec.seed.wrapping_mul(0x2545_f491_4f6c_dd1d)
-        )),
+        scenario_id: Some(format!("{:016x}", spec.seed.wrapping_mul(0x2545_f491_4f6c_dd1d))),
         timestamps_seconds: (0..STEPS).map(|t| t as f64 / 10.0).collect(),
         current_time_index: Some(CURRENT as i32),
         objects_of_interest: vec![tracks[0].id.unwrap(), tracks[1].id.unwrap()],

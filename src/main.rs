@@ -66,9 +66,7 @@ struct RenderArgs {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
     match Cli::parse().command {
         Command::Render(args) => render(args),
@@ -94,8 +92,7 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
         bail!("no agents to render: pass --agents (the scenario has no objects_of_interest)");
     }
     let rasterizer = Rasterizer::new(RasterConfig::default())?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     for (k, &agent) in agents.iter().enumerate() {
         let partner = (agents.len() == 2).then(|| agents[1 - k]);
         let image = match args.mode {
@@ -104,9 +101,7 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
             Mode::Rerasterized => {
                 let partner = partner.expect("a pair was resolved");
                 let future = match args.overlay_from {
-                    OverlayFrom::ConstantVelocity => {
-                        scene.current_state(partner).constant_velocity_future()
-                    }
+                    OverlayFrom::ConstantVelocity => scene.current_state(partner).constant_velocity_future(),
                     OverlayFrom::GroundTruth => {
                         let f = scene.future(partner);
                         if f.len() < air2::scene::FUTURE_STEPS || f.iter().any(|s| !s.valid) {
@@ -137,8 +132,7 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
             scene.agents[agent].id
         );
         let path = args.out.join(name);
-        std::fs::write(&path, image.to_png())
-            .with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, image.to_png()).with_context(|| format!("writing {}", path.display()))?;
         println!("{}", path.display());
     }
     Ok(())

@@ -22,5 +22,4 @@ pub mod onnx {
 }
 
 /// Encoded `FileDescriptorSet` of every proto above, for server reflection.
-pub const FILE_DESCRIPTOR_SET: &[u8] =
-    include_bytes!(concat!(env!("OUT_DIR"), "/air2_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/air2_descriptor.bin"));

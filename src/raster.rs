@@ -21,8 +21,7 @@ use serde::{Deserialize, Serialize};
 use tiny_skia::{FillRule, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
 use crate::scene::{
-    Bounds, FUTURE_STEPS, FeatureKind, HISTORY_STEPS, LaneType, RoadEdgeType, Scene, SignalState,
-    State,
+    Bounds, FUTURE_STEPS, FeatureKind, HISTORY_STEPS, LaneType, RoadEdgeType, Scene, SignalState, State,
 };
 
 pub type Rgb = [u8; 3];
@@ -168,10 +167,7 @@ impl RasterConfig {
         if !(1..=HISTORY_STEPS).contains(&self.history_frames) {
             return bad("history_frames must be in 1..=11");
         }
-        for (name, f) in [
-            ("history_fade", self.history_fade),
-            ("overlay_fade", self.overlay_fade),
-        ] {
+        for (name, f) in [("history_fade", self.history_fade), ("overlay_fade", self.overlay_fade)] {
             if !(f.is_finite() && (0.0..=1.0).contains(&f)) {
                 return Err(RasterError::Config(format!("{name} must be in [0, 1]")));
             }
@@ -271,10 +267,7 @@ impl Raster {
 
     /// RGB at (column, row).
     pub fn rgb(&self, column: u32, row: u32) -> Rgb {
-        let p = self
-            .pixmap
-            .pixel(column, row)
-            .expect("pixel inside the image");
+        let p = self.pixmap.pixel(column, row).expect("pixel inside the image");
         [p.red(), p.green(), p.blue()]
     }
 
@@ -332,10 +325,7 @@ impl Rasterizer {
 
     /// The view centred on `agent`'s current state.
     pub fn view(&self, scene: &Scene, agent: usize) -> Result<View, RasterError> {
-        let a = scene
-            .agents
-            .get(agent)
-            .ok_or(RasterError::NoSuchAgent(agent))?;
+        let a = scene.agents.get(agent).ok_or(RasterError::NoSuchAgent(agent))?;
         let s = scene.current_state(agent);
         if !s.valid {
             return Err(RasterError::InvalidCurrentState(a.id));
@@ -345,12 +335,7 @@ impl Rasterizer {
 
     /// The base image of `agent`. `partner`, if given, is drawn green too
     /// (AIR²'s "green" interaction input).
-    pub fn render(
-        &self,
-        scene: &Scene,
-        agent: usize,
-        partner: Option<usize>,
-    ) -> Result<Raster, RasterError> {
+    pub fn render(&self, scene: &Scene, agent: usize, partner: Option<usize>) -> Result<Raster, RasterError> {
         let view = self.view(scene, agent)?;
         if let Some(p) = partner {
             scene.agents.get(p).ok_or(RasterError::NoSuchAgent(p))?;
@@ -364,11 +349,7 @@ impl Rasterizer {
         // Per channel: where the agent layer is non-zero it replaces the road.
         // The agent layer is premultiplied on transparent black, so its RGB is
         // exactly what AIR's layer drawn on a black canvas holds.
-        for (r, a) in road
-            .data_mut()
-            .chunks_exact_mut(4)
-            .zip(agents.data().chunks_exact(4))
-        {
+        for (r, a) in road.data_mut().chunks_exact_mut(4).zip(agents.data().chunks_exact(4)) {
             for c in 0..3 {
                 if a[c] != 0 {
                     r[c] = a[c];
@@ -389,9 +370,7 @@ impl Rasterizer {
         trajectory: &[[f64; 2]],
     ) -> Result<Raster, RasterError> {
         if trajectory.len() != FUTURE_STEPS {
-            return Err(RasterError::OverlayLength {
-                got: trajectory.len(),
-            });
+            return Err(RasterError::OverlayLength { got: trajectory.len() });
         }
         let view = self.view(scene, agent)?;
         let stride = self.config.overlay_stride;
@@ -415,10 +394,7 @@ impl Rasterizer {
             pb.move_to(a.0, a.1);
             pb.line_to(b.0, b.1);
             if let Some(path) = pb.finish() {
-                let p = paint(
-                    self.config.palette.overlay,
-                    self.config.overlay_fade.powi(i as i32),
-                );
+                let p = paint(self.config.palette.overlay, self.config.overlay_fade.powi(i as i32));
                 pixmap.stroke_path(&path, &p, &stroke, Transform::identity(), None);
             }
         }
@@ -469,11 +445,7 @@ impl Rasterizer {
                 continue;
             }
             let signal = match f.kind {
-                FeatureKind::Lane(_) => scene
-                    .signals
-                    .iter()
-                    .find(|s| s.lane_id == f.id)
-                    .map(|s| s.state),
+                FeatureKind::Lane(_) => scene.signals.iter().find(|s| s.lane_id == f.id).map(|s| s.state),
                 _ => None,
             };
             let colour = self.lane_colour(f.kind, signal);
@@ -499,13 +471,7 @@ impl Rasterizer {
         };
         for (colour, pb) in batches {
             if let Some(path) = pb.finish() {
-                pixmap.stroke_path(
-                    &path,
-                    &paint(colour, 1.0),
-                    &stroke,
-                    Transform::identity(),
-                    None,
-                );
+                pixmap.stroke_path(&path, &paint(colour, 1.0), &stroke, Transform::identity(), None);
             }
         }
         if let Some(path) = stop_signs.finish() {
@@ -519,21 +485,13 @@ impl Rasterizer {
         }
     }
 
-    fn draw_agents(
-        &self,
-        pixmap: &mut Pixmap,
-        scene: &Scene,
-        view: &View,
-        agent: usize,
-        partner: Option<usize>,
-    ) {
+    fn draw_agents(&self, pixmap: &mut Pixmap, scene: &Scene, view: &View, agent: usize, partner: Option<usize>) {
         let cfg = &self.config;
         let (w, h) = (cfg.width, cfg.height);
         let k = cfg.pixels_per_metre;
         let frames = cfg.history_frames;
         let green = |i: usize| i == agent || Some(i) == partner;
-        let histories: Vec<[State; HISTORY_STEPS]> =
-            (0..scene.agents.len()).map(|i| scene.history(i)).collect();
+        let histories: Vec<[State; HISTORY_STEPS]> = (0..scene.agents.len()).map(|i| scene.history(i)).collect();
         for f in 0..frames {
             let step = HISTORY_STEPS - frames + f;
             // Drawing frame f at fade^(frames-1-f) equals AIR's "multiply the
@@ -549,20 +507,13 @@ impl Rasterizer {
                 }
                 let (c, r) = view.to_pixel(s.x, s.y);
                 let reach = 0.5 * s.length.hypot(s.width) * k + 2.0;
-                if c + reach < 0.0
-                    || r + reach < 0.0
-                    || c - reach > w as f32
-                    || r - reach > h as f32
-                {
+                if c + reach < 0.0 || r + reach < 0.0 || c - reach > w as f32 || r - reach > h as f32 {
                     continue;
                 }
                 let pb = if green(i) { &mut own } else { &mut others };
                 add_box(pb, view, s, k);
             }
-            for (pb, colour) in [
-                (others, cfg.palette.agent_other),
-                (own, cfg.palette.agent_self),
-            ] {
+            for (pb, colour) in [(others, cfg.palette.agent_other), (own, cfg.palette.agent_self)] {
                 if let Some(path) = pb.finish() {
                     pixmap.fill_path(
                         &path,
@@ -605,14 +556,7 @@ fn segment_may_show(a: (f32, f32), b: (f32, f32), w: u32, h: u32, pad: f32) -> b
 
 /// Adds the visible runs of a polyline (or closed polygon) to `pb`, skipping
 /// segments wholly off one side of the image.
-fn add_polyline(
-    pb: &mut PathBuilder,
-    pts: impl Iterator<Item = (f32, f32)>,
-    closed: bool,
-    w: u32,
-    h: u32,
-    line: f32,
-) {
+fn add_polyline(pb: &mut PathBuilder, pts: impl Iterator<Item = (f32, f32)>, closed: bool, w: u32, h: u32, line: f32) {
     let pad = line + 1.0;
     let mut first = None;
     let mut prev: Option<(f32, f32)> = None;

@@ -89,10 +89,7 @@ pub fn environment() -> Result<Environment, RuntimeError> {
                 reason,
             };
             let builder = ort::init_from(&path).map_err(|e| load_err(e.to_string()))?;
-            builder
-                .with_name("air2")
-                .build()
-                .map_err(|e| load_err(e.to_string()))
+            builder.with_name("air2").build().map_err(|e| load_err(e.to_string()))
         })
         .clone()
 }

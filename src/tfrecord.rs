@@ -26,9 +26,7 @@ pub enum TfRecordError {
     Io { offset: u64, source: io::Error },
     #[error("record at byte {offset}: file ends inside the {part}")]
     Truncated { offset: u64, part: &'static str },
-    #[error(
-        "record at byte {offset}: {part} checksum mismatch (stored {stored:#010x}, computed {computed:#010x})"
-    )]
+    #[error("record at byte {offset}: {part} checksum mismatch (stored {stored:#010x}, computed {computed:#010x})")]
     Checksum {
         offset: u64,
         part: &'static str,
@@ -36,11 +34,7 @@ pub enum TfRecordError {
         computed: u32,
     },
     #[error("record at byte {offset}: length {length} exceeds the limit of {limit} bytes")]
-    TooLarge {
-        offset: u64,
-        length: u64,
-        limit: u64,
-    },
+    TooLarge { offset: u64, length: u64, limit: u64 },
     #[error("record {index} at byte {offset}: not a WOMD Scenario: {source}")]
     Decode {
         index: usize,
@@ -109,16 +103,11 @@ impl<R: Read> RecordReader<R> {
     fn read_record(&mut self) -> Result<Option<Vec<u8>>, TfRecordError> {
         let offset = self.offset;
         let mut header = [0u8; 12];
-        match read_full(&mut self.inner, &mut header)
-            .map_err(|source| TfRecordError::Io { offset, source })?
-        {
+        match read_full(&mut self.inner, &mut header).map_err(|source| TfRecordError::Io { offset, source })? {
             0 => return Ok(None),
             12 => {}
             _ => {
-                return Err(TfRecordError::Truncated {
-                    offset,
-                    part: "header",
-                });
+                return Err(TfRecordError::Truncated { offset, part: "header" });
             }
         }
         let length = u64::from_le_bytes(header[..8].try_into().unwrap());
@@ -146,16 +135,10 @@ impl<R: Read> RecordReader<R> {
             .read_to_end(&mut data)
             .map_err(|source| TfRecordError::Io { offset, source })?;
         if data.len() as u64 != length {
-            return Err(TfRecordError::Truncated {
-                offset,
-                part: "data",
-            });
+            return Err(TfRecordError::Truncated { offset, part: "data" });
         }
         let mut footer = [0u8; 4];
-        if read_full(&mut self.inner, &mut footer)
-            .map_err(|source| TfRecordError::Io { offset, source })?
-            != 4
-        {
+        if read_full(&mut self.inner, &mut footer).map_err(|source| TfRecordError::Io { offset, source })? != 4 {
             return Err(TfRecordError::Truncated {
                 offset,
                 part: "data checksum",
@@ -250,12 +233,11 @@ pub fn read_scenarios(path: impl AsRef<Path>) -> Result<Vec<Scenario>, TfRecordE
             None => return Ok(out),
             Some(Err(e)) => return Err(e),
             Some(Ok(bytes)) => {
-                let s =
-                    Scenario::decode(bytes.as_slice()).map_err(|source| TfRecordError::Decode {
-                        index: out.len(),
-                        offset,
-                        source,
-                    })?;
+                let s = Scenario::decode(bytes.as_slice()).map_err(|source| TfRecordError::Decode {
+                    index: out.len(),
+                    offset,
+                    source,
+                })?;
                 out.push(s);
             }
         }
@@ -282,9 +264,7 @@ mod tests {
     fn round_trips_records() {
         let bytes = two_records();
         assert_eq!(bytes.len(), 16 + 5 + 16);
-        let recs: Vec<_> = RecordReader::new(bytes.as_slice())
-            .collect::<Result<_, _>>()
-            .unwrap();
+        let recs: Vec<_> = RecordReader::new(bytes.as_slice()).collect::<Result<_, _>>().unwrap();
         assert_eq!(recs, vec![b"hello".to_vec(), vec![]]);
     }
 
@@ -292,10 +272,7 @@ mod tests {
     fn corrupt_data_names_the_record_offset() {
         let mut bytes = two_records();
         bytes[12] ^= 1; // first payload byte
-        let err = RecordReader::new(bytes.as_slice())
-            .next()
-            .unwrap()
-            .unwrap_err();
+        let err = RecordReader::new(bytes.as_slice()).next().unwrap().unwrap_err();
         assert!(
             matches!(
                 err,
@@ -346,30 +323,18 @@ mod tests {
         let len = (u64::MAX / 2).to_le_bytes();
         let mut bytes = len.to_vec();
         bytes.extend(masked_crc32c(&len).to_le_bytes());
-        let err = RecordReader::new(bytes.as_slice())
-            .next()
-            .unwrap()
-            .unwrap_err();
-        assert!(
-            matches!(err, TfRecordError::TooLarge { offset: 0, .. }),
-            "{err}"
-        );
+        let err = RecordReader::new(bytes.as_slice()).next().unwrap().unwrap_err();
+        assert!(matches!(err, TfRecordError::TooLarge { offset: 0, .. }), "{err}");
     }
 
     #[test]
     fn reads_gzip_files() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("x.tfrecord.gz");
-        let mut gz = flate2::write::GzEncoder::new(
-            File::create(&path).unwrap(),
-            flate2::Compression::fast(),
-        );
+        let mut gz = flate2::write::GzEncoder::new(File::create(&path).unwrap(), flate2::Compression::fast());
         gz.write_all(&two_records()).unwrap();
         gz.finish().unwrap();
-        let recs: Vec<_> = RecordReader::open(&path)
-            .unwrap()
-            .collect::<Result<_, _>>()
-            .unwrap();
+        let recs: Vec<_> = RecordReader::open(&path).unwrap().collect::<Result<_, _>>().unwrap();
         assert_eq!(recs.len(), 2);
         assert_eq!(recs[0], b"hello");
     }

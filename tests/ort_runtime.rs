@@ -4,9 +4,9 @@
 //! numbers, which the trainer's exporter relies on.
 
 use air2::proto::onnx::{
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto,
-    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto, attribute_proto::AttributeType,
-    tensor_proto::DataType, tensor_shape_proto, type_proto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto, attribute_proto::AttributeType, tensor_proto::DataType,
+    tensor_shape_proto, type_proto,
 };
 use air2::runtime::{SessionOptions, session_from_memory};
 use ort::value::Tensor;
@@ -100,8 +100,7 @@ fn onnx_runtime_runs_a_model_we_wrote() {
     let x: Vec<f32> = vec![1.0, -2.0, 0.5, 3.0, 0.25, -1.0];
     let model = gemm_relu_model(&w, &b, alpha);
 
-    let mut session = session_from_memory(&model, &SessionOptions::default())
-        .expect("ONNX Runtime loads our model");
+    let mut session = session_from_memory(&model, &SessionOptions::default()).expect("ONNX Runtime loads our model");
     let meta = session.metadata().unwrap();
     assert_eq!(
         meta.custom("air2.contract").as_deref(),

@@ -21,9 +21,7 @@ pub const FUTURE_STEPS: usize = 80;
 pub const STEP_SECONDS: f64 = 0.1;
 
 /// Object types, numbered as WOMD's `Track.ObjectType`.
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentType {
     Vehicle = 1,
@@ -35,11 +33,7 @@ pub enum AgentType {
 
 impl AgentType {
     /// The three types the models predict, in head order.
-    pub const PREDICTED: [AgentType; 3] = [
-        AgentType::Vehicle,
-        AgentType::Pedestrian,
-        AgentType::Cyclist,
-    ];
+    pub const PREDICTED: [AgentType; 3] = [AgentType::Vehicle, AgentType::Pedestrian, AgentType::Cyclist];
 
     pub fn from_code(code: i32) -> Option<Self> {
         Some(match code {
@@ -156,14 +150,9 @@ pub enum RoadEdgeType {
 
 impl LaneType {
     pub fn from_code(code: i32) -> Option<Self> {
-        [
-            Self::Undefined,
-            Self::Freeway,
-            Self::SurfaceStreet,
-            Self::BikeLane,
-        ]
-        .get(usize::try_from(code).ok()?)
-        .copied()
+        [Self::Undefined, Self::Freeway, Self::SurfaceStreet, Self::BikeLane]
+            .get(usize::try_from(code).ok()?)
+            .copied()
     }
 }
 
@@ -239,10 +228,7 @@ impl Bounds {
     }
 
     pub fn intersects(&self, o: &Bounds) -> bool {
-        self.min_x <= o.max_x
-            && o.min_x <= self.max_x
-            && self.min_y <= o.max_y
-            && o.min_y <= self.max_y
+        self.min_x <= o.max_x && o.min_x <= self.max_x && self.min_y <= o.max_y && o.min_y <= self.max_y
     }
 }
 
@@ -370,16 +356,14 @@ impl Scene {
                     format!("agent {id} is already named by {field}[{j}]"),
                 ));
             }
-            let idx = self.agent_index(id).ok_or_else(|| {
-                SceneError::invalid(at(), format!("no agent with id {id} in the scene"))
-            })?;
+            let idx = self
+                .agent_index(id)
+                .ok_or_else(|| SceneError::invalid(at(), format!("no agent with id {id} in the scene")))?;
             let agent = &self.agents[idx];
             if !agent.agent_type.is_predicted() {
                 return Err(SceneError::invalid(
                     at(),
-                    format!(
-                        "agent {id} is of type other; only vehicles, pedestrians and cyclists are predicted"
-                    ),
+                    format!("agent {id} is of type other; only vehicles, pedestrians and cyclists are predicted"),
                 ));
             }
             if !self.current_state(idx).valid {

@@ -4,12 +4,10 @@
 //! carries exactly 11 history states, types must be set, a map feature's type
 //! must match its kind and a stop sign is exactly one point.
 
-use super::validate::{
-    StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state,
-};
+use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
 use super::{
-    Agent, AgentType, FeatureKind, HISTORY_STEPS, LaneType, Limits, MapFeature, RoadEdgeType,
-    RoadLineType, Scene, SceneError, Signal, SignalState, State, wrap_angle,
+    Agent, AgentType, FeatureKind, HISTORY_STEPS, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene,
+    SceneError, Signal, SignalState, State, wrap_angle,
 };
 use crate::proto::air2::v1::{self as api, map_feature::WomdType};
 
@@ -26,16 +24,8 @@ const NAMES: StateFieldNames = StateFieldNames {
 impl Scene {
     /// Converts a snapshot; `field` prefixes error paths (e.g.
     /// `scene.snapshot`).
-    pub fn from_snapshot(
-        s: &api::Scene,
-        limits: &Limits,
-        field: &str,
-    ) -> Result<Scene, SceneError> {
-        check_count(
-            || format!("{field}.agents"),
-            s.agents.len(),
-            limits.max_agents,
-        )?;
+    pub fn from_snapshot(s: &api::Scene, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
+        check_count(|| format!("{field}.agents"), s.agents.len(), limits.max_agents)?;
         check_count(
             || format!("{field}.map_features"),
             s.map_features.len(),
@@ -100,8 +90,7 @@ impl Scene {
         let mut total_points = 0usize;
         for (fi, f) in s.map_features.iter().enumerate() {
             let at = |what: &str| format!("{field}.map_features[{fi}].{what}");
-            let kind =
-                feature_kind(f).map_err(|(what, reason)| SceneError::invalid(at(what), reason))?;
+            let kind = feature_kind(f).map_err(|(what, reason)| SceneError::invalid(at(what), reason))?;
             total_points += f.points.len();
             check_count(
                 || format!("{field}.map_features (points in all)"),
@@ -109,10 +98,7 @@ impl Scene {
                 limits.max_map_points,
             )?;
             if f.points.is_empty() {
-                return Err(SceneError::invalid(
-                    at("points"),
-                    "must hold at least one point",
-                ));
+                return Err(SceneError::invalid(at("points"), "must hold at least one point"));
             }
             if kind == FeatureKind::StopSign && f.points.len() != 1 {
                 return Err(SceneError::invalid(
@@ -122,10 +108,8 @@ impl Scene {
             }
             let mut pts = Vec::with_capacity(f.points.len());
             for (pi, p) in f.points.iter().enumerate() {
-                check_coordinate(p.x, limits)
-                    .map_err(|r| SceneError::invalid(at(&format!("points[{pi}].x")), r))?;
-                check_coordinate(p.y, limits)
-                    .map_err(|r| SceneError::invalid(at(&format!("points[{pi}].y")), r))?;
+                check_coordinate(p.x, limits).map_err(|r| SceneError::invalid(at(&format!("points[{pi}].x")), r))?;
+                check_coordinate(p.y, limits).map_err(|r| SceneError::invalid(at(&format!("points[{pi}].y")), r))?;
                 pts.push([p.x, p.y]);
             }
             map_features.push(MapFeature::new(f.id, kind, pts));
@@ -160,8 +144,7 @@ impl Scene {
 
 fn feature_kind(f: &api::MapFeature) -> Result<FeatureKind, (&'static str, String)> {
     use api::MapFeatureKind as K;
-    let kind = K::try_from(f.kind)
-        .map_err(|_| ("kind", format!("unknown map feature kind {}", f.kind)))?;
+    let kind = K::try_from(f.kind).map_err(|_| ("kind", format!("unknown map feature kind {}", f.kind)))?;
     let mismatch = |t: &str| {
         Err((
             "womd_type",
@@ -176,13 +159,13 @@ fn feature_kind(f: &api::MapFeature) -> Result<FeatureKind, (&'static str, Strin
             FeatureKind::Lane(LaneType::from_code(v).ok_or_else(|| bad("lane_type", v))?)
         }
         (K::RoadLine, None) => FeatureKind::RoadLine(RoadLineType::Unknown),
-        (K::RoadLine, Some(WomdType::RoadLineType(v))) => FeatureKind::RoadLine(
-            RoadLineType::from_code(v).ok_or_else(|| bad("road_line_type", v))?,
-        ),
+        (K::RoadLine, Some(WomdType::RoadLineType(v))) => {
+            FeatureKind::RoadLine(RoadLineType::from_code(v).ok_or_else(|| bad("road_line_type", v))?)
+        }
         (K::RoadEdge, None) => FeatureKind::RoadEdge(RoadEdgeType::Unknown),
-        (K::RoadEdge, Some(WomdType::RoadEdgeType(v))) => FeatureKind::RoadEdge(
-            RoadEdgeType::from_code(v).ok_or_else(|| bad("road_edge_type", v))?,
-        ),
+        (K::RoadEdge, Some(WomdType::RoadEdgeType(v))) => {
+            FeatureKind::RoadEdge(RoadEdgeType::from_code(v).ok_or_else(|| bad("road_edge_type", v))?)
+        }
         (_, Some(WomdType::LaneType(_))) => return mismatch("lane_type"),
         (_, Some(WomdType::RoadLineType(_))) => return mismatch("road_line_type"),
         (_, Some(WomdType::RoadEdgeType(_))) => return mismatch("road_edge_type"),

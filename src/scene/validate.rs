@@ -48,11 +48,7 @@ pub enum SceneError {
     #[error("{field}: {reason}")]
     Invalid { field: String, reason: String },
     #[error("{field}: {count} exceeds the limit of {limit}")]
-    TooMany {
-        field: String,
-        count: usize,
-        limit: usize,
-    },
+    TooMany { field: String, count: usize, limit: usize },
     #[error("{field}: not a valid serialized WOMD Scenario: {reason}")]
     Decode { field: String, reason: String },
 }
@@ -68,18 +64,12 @@ impl SceneError {
     /// The request field the error is about.
     pub fn field(&self) -> &str {
         match self {
-            Self::Invalid { field, .. }
-            | Self::TooMany { field, .. }
-            | Self::Decode { field, .. } => field,
+            Self::Invalid { field, .. } | Self::TooMany { field, .. } | Self::Decode { field, .. } => field,
         }
     }
 }
 
-pub(crate) fn check_count(
-    field: impl FnOnce() -> String,
-    count: usize,
-    limit: usize,
-) -> Result<(), SceneError> {
+pub(crate) fn check_count(field: impl FnOnce() -> String, count: usize, limit: usize) -> Result<(), SceneError> {
     if count > limit {
         Err(SceneError::TooMany {
             field: field(),
@@ -130,11 +120,7 @@ pub(crate) fn check_state(
     if s.speed() > limits.max_speed {
         return Err(err(
             names.velocity_x,
-            format!(
-                "speed {} m/s exceeds the limit of {} m/s",
-                s.speed(),
-                limits.max_speed
-            ),
+            format!("speed {} m/s exceeds the limit of {} m/s", s.speed(), limits.max_speed),
         ));
     }
     for (name, v) in [(names.length, s.length), (names.width, s.width)] {
@@ -152,10 +138,7 @@ pub(crate) fn check_coordinate(v: f64, limits: &Limits) -> Result<(), String> {
     if !v.is_finite() {
         Err(format!("not finite ({v})"))
     } else if v.abs() > limits.max_abs_coordinate {
-        Err(format!(
-            "|{v}| exceeds the limit of {} m",
-            limits.max_abs_coordinate
-        ))
+        Err(format!("|{v}| exceeds the limit of {} m", limits.max_abs_coordinate))
     } else {
         Ok(())
     }
@@ -186,10 +169,7 @@ pub(crate) fn check_agents(agents: &[super::Agent], field: &str) -> Result<(), S
 }
 
 /// Checks unique map feature ids.
-pub(crate) fn check_feature_ids(
-    features: &[super::MapFeature],
-    field: &str,
-) -> Result<(), SceneError> {
+pub(crate) fn check_feature_ids(features: &[super::MapFeature], field: &str) -> Result<(), SceneError> {
     let mut seen = std::collections::HashMap::with_capacity(features.len());
     for (i, f) in features.iter().enumerate() {
         if let Some(j) = seen.insert(f.id, i) {

@@ -8,12 +8,10 @@
 
 use prost::Message;
 
-use super::validate::{
-    StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state,
-};
+use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
 use super::{
-    Agent, AgentType, FeatureKind, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene,
-    SceneError, Signal, SignalState, State, wrap_angle,
+    Agent, AgentType, FeatureKind, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene, SceneError, Signal,
+    SignalState, State, wrap_angle,
 };
 use crate::proto::waymo::{self, map_feature::FeatureData};
 
@@ -29,11 +27,7 @@ const NAMES: StateFieldNames = StateFieldNames {
 
 impl Scene {
     /// Decodes and converts one serialized `Scenario` (a TFRecord payload).
-    pub fn from_womd_bytes(
-        bytes: &[u8],
-        limits: &Limits,
-        field: &str,
-    ) -> Result<Scene, SceneError> {
+    pub fn from_womd_bytes(bytes: &[u8], limits: &Limits, field: &str) -> Result<Scene, SceneError> {
         let scenario = waymo::Scenario::decode(bytes).map_err(|e| SceneError::Decode {
             field: field.into(),
             reason: e.to_string(),
@@ -42,16 +36,8 @@ impl Scene {
     }
 
     /// Converts a decoded `Scenario`; `field` prefixes error paths.
-    pub fn from_womd(
-        s: &waymo::Scenario,
-        limits: &Limits,
-        field: &str,
-    ) -> Result<Scene, SceneError> {
-        check_count(
-            || format!("{field}.tracks"),
-            s.tracks.len(),
-            limits.max_agents,
-        )?;
+    pub fn from_womd(s: &waymo::Scenario, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
+        check_count(|| format!("{field}.tracks"), s.tracks.len(), limits.max_agents)?;
         check_count(
             || format!("{field}.map_features"),
             s.map_features.len(),
@@ -86,10 +72,7 @@ impl Scene {
                 t.states.len(),
                 limits.max_steps,
             )?;
-            let agent_type = t
-                .object_type
-                .and_then(AgentType::from_code)
-                .unwrap_or(AgentType::Other);
+            let agent_type = t.object_type.and_then(AgentType::from_code).unwrap_or(AgentType::Other);
             let mut states = Vec::with_capacity(t.states.len());
             for (si, o) in t.states.iter().enumerate() {
                 let st = State {
@@ -102,9 +85,7 @@ impl Scene {
                     width: o.width.unwrap_or(0.0),
                     valid: o.valid.unwrap_or(false),
                 };
-                check_state(&st, limits, &NAMES, &|| {
-                    format!("{field}.tracks[{ti}].states[{si}]")
-                })?;
+                check_state(&st, limits, &NAMES, &|| format!("{field}.tracks[{ti}].states[{si}]"))?;
                 states.push(State {
                     heading: wrap_angle(st.heading),
                     ..st
@@ -125,48 +106,36 @@ impl Scene {
             let at = |what: &str| format!("{field}.map_features[{fi}].{what}");
             let (kind, points, what): (_, Vec<&waymo::MapPoint>, _) = match &f.feature_data {
                 Some(FeatureData::Lane(l)) => (
-                    FeatureKind::Lane(
-                        LaneType::from_code(l.r#type.unwrap_or(0)).unwrap_or(LaneType::Undefined),
-                    ),
+                    FeatureKind::Lane(LaneType::from_code(l.r#type.unwrap_or(0)).unwrap_or(LaneType::Undefined)),
                     l.polyline.iter().collect(),
                     "lane.polyline",
                 ),
                 Some(FeatureData::RoadLine(l)) => (
                     FeatureKind::RoadLine(
-                        RoadLineType::from_code(l.r#type.unwrap_or(0))
-                            .unwrap_or(RoadLineType::Unknown),
+                        RoadLineType::from_code(l.r#type.unwrap_or(0)).unwrap_or(RoadLineType::Unknown),
                     ),
                     l.polyline.iter().collect(),
                     "road_line.polyline",
                 ),
                 Some(FeatureData::RoadEdge(l)) => (
                     FeatureKind::RoadEdge(
-                        RoadEdgeType::from_code(l.r#type.unwrap_or(0))
-                            .unwrap_or(RoadEdgeType::Unknown),
+                        RoadEdgeType::from_code(l.r#type.unwrap_or(0)).unwrap_or(RoadEdgeType::Unknown),
                     ),
                     l.polyline.iter().collect(),
                     "road_edge.polyline",
                 ),
-                Some(FeatureData::StopSign(p)) => (
-                    FeatureKind::StopSign,
-                    p.position.iter().collect(),
-                    "stop_sign.position",
-                ),
-                Some(FeatureData::Crosswalk(p)) => (
-                    FeatureKind::Crosswalk,
-                    p.polygon.iter().collect(),
-                    "crosswalk.polygon",
-                ),
-                Some(FeatureData::SpeedBump(p)) => (
-                    FeatureKind::SpeedBump,
-                    p.polygon.iter().collect(),
-                    "speed_bump.polygon",
-                ),
-                Some(FeatureData::Driveway(p)) => (
-                    FeatureKind::Driveway,
-                    p.polygon.iter().collect(),
-                    "driveway.polygon",
-                ),
+                Some(FeatureData::StopSign(p)) => {
+                    (FeatureKind::StopSign, p.position.iter().collect(), "stop_sign.position")
+                }
+                Some(FeatureData::Crosswalk(p)) => {
+                    (FeatureKind::Crosswalk, p.polygon.iter().collect(), "crosswalk.polygon")
+                }
+                Some(FeatureData::SpeedBump(p)) => {
+                    (FeatureKind::SpeedBump, p.polygon.iter().collect(), "speed_bump.polygon")
+                }
+                Some(FeatureData::Driveway(p)) => {
+                    (FeatureKind::Driveway, p.polygon.iter().collect(), "driveway.polygon")
+                }
                 // A feature with no data draws nothing; skipping it is harmless.
                 None => continue,
             };
@@ -179,10 +148,8 @@ impl Scene {
             let mut pts = Vec::with_capacity(points.len());
             for (pi, p) in points.iter().enumerate() {
                 let (x, y) = (p.x.unwrap_or(0.0), p.y.unwrap_or(0.0));
-                check_coordinate(x, limits)
-                    .map_err(|r| SceneError::invalid(format!("{}[{pi}].x", at(what)), r))?;
-                check_coordinate(y, limits)
-                    .map_err(|r| SceneError::invalid(format!("{}[{pi}].y", at(what)), r))?;
+                check_coordinate(x, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].x", at(what)), r))?;
+                check_coordinate(y, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].y", at(what)), r))?;
                 pts.push([x, y]);
             }
             if pts.is_empty() {
@@ -214,15 +181,12 @@ impl Scene {
         let mut tracks_to_predict = Vec::with_capacity(s.tracks_to_predict.len());
         for (i, r) in s.tracks_to_predict.iter().enumerate() {
             let ti = r.track_index.unwrap_or(0);
-            let agent = usize::try_from(ti)
-                .ok()
-                .and_then(|t| agents.get(t))
-                .ok_or_else(|| {
-                    SceneError::invalid(
-                        format!("{field}.tracks_to_predict[{i}].track_index"),
-                        format!("{ti} is not an index of tracks (0..{})", agents.len()),
-                    )
-                })?;
+            let agent = usize::try_from(ti).ok().and_then(|t| agents.get(t)).ok_or_else(|| {
+                SceneError::invalid(
+                    format!("{field}.tracks_to_predict[{i}].track_index"),
+                    format!("{ti} is not an index of tracks (0..{})", agents.len()),
+                )
+            })?;
             tracks_to_predict.push(agent.id);
         }
 
@@ -232,11 +196,7 @@ impl Scene {
             agents,
             map_features,
             signals,
-            objects_of_interest: s
-                .objects_of_interest
-                .iter()
-                .map(|&i| i64::from(i))
-                .collect(),
+            objects_of_interest: s.objects_of_interest.iter().map(|&i| i64::from(i)).collect(),
             tracks_to_predict,
         })
     }
