@@ -305,6 +305,18 @@ pub struct Rasterizer {
     config: RasterConfig,
 }
 
+/// Our pixel coordinates put pixel centres on integers (as AIR's OpenCV
+/// drawing does: "column 112" is the centre of pixel 112); tiny-skia puts
+/// them at +0.5, so every draw call shifts by half a pixel.
+const PIXEL_CENTRES: Transform = Transform {
+    sx: 1.0,
+    kx: 0.0,
+    ky: 0.0,
+    sy: 1.0,
+    tx: 0.5,
+    ty: 0.5,
+};
+
 fn paint(c: Rgb, scale: f32) -> Paint<'static> {
     let s = |v: u8| (f32::from(v) * scale).round().clamp(0.0, 255.0) as u8;
     let mut p = Paint::default();
@@ -395,7 +407,7 @@ impl Rasterizer {
             pb.line_to(b.0, b.1);
             if let Some(path) = pb.finish() {
                 let p = paint(self.config.palette.overlay, self.config.overlay_fade.powi(i as i32));
-                pixmap.stroke_path(&path, &p, &stroke, Transform::identity(), None);
+                pixmap.stroke_path(&path, &p, &stroke, PIXEL_CENTRES, None);
             }
         }
         Ok(Raster { pixmap })
@@ -471,7 +483,7 @@ impl Rasterizer {
         };
         for (colour, pb) in batches {
             if let Some(path) = pb.finish() {
-                pixmap.stroke_path(&path, &paint(colour, 1.0), &stroke, Transform::identity(), None);
+                pixmap.stroke_path(&path, &paint(colour, 1.0), &stroke, PIXEL_CENTRES, None);
             }
         }
         if let Some(path) = stop_signs.finish() {
@@ -479,7 +491,7 @@ impl Rasterizer {
                 &path,
                 &paint(self.config.palette.stop_sign, 1.0),
                 FillRule::Winding,
-                Transform::identity(),
+                PIXEL_CENTRES,
                 None,
             );
         }
@@ -515,13 +527,7 @@ impl Rasterizer {
             }
             for (pb, colour) in [(others, cfg.palette.agent_other), (own, cfg.palette.agent_self)] {
                 if let Some(path) = pb.finish() {
-                    pixmap.fill_path(
-                        &path,
-                        &paint(colour, scale),
-                        FillRule::Winding,
-                        Transform::identity(),
-                        None,
-                    );
+                    pixmap.fill_path(&path, &paint(colour, scale), FillRule::Winding, PIXEL_CENTRES, None);
                 }
             }
         }
