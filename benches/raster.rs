@@ -1,1 +1,49 @@
-fn main() {}
+//! One 224x448 raster: (a) a WOMD-sized scene (~300 map features, ~20k
+//! points, 80 agents; `fixture::FixtureSpec::womd_sized`), (b) a small scene,
+//! (c) the re-rasterization overlay on a base image, (d) the real WOMD scene
+//! of ../shared/womd/real-1.tfrecord where present. Single-threaded.
+//!
+//! cargo bench --bench raster
+
+use air2::fixture::{FixtureSpec, scenario};
+use air2::raster::{RasterConfig, Rasterizer};
+use air2::scene::{Limits, Scene};
+use criterion::{Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+
+fn bench(c: &mut Criterion) {
+    let r = Rasterizer::new(RasterConfig::default()).unwrap();
+    let big = Scene::from_womd(&scenario(&FixtureSpec::womd_sized(3)), &Limits::default(), "s").unwrap();
+    let small = Scene::from_womd(&scenario(&FixtureSpec::small(1)), &Limits::default(), "s").unwrap();
+    let mut chw = vec![0f32; RasterConfig::default().chw_len()];
+
+    let mut g = c.benchmark_group("raster");
+    g.bench_function("womd_sized/base", |b| b.iter(|| r.render(black_box(&big), 0, None).unwrap()));
+    g.bench_function("womd_sized/base+chw", |b| {
+        b.iter(|| {
+            r.render(black_box(&big), 0, None).unwrap().write_chw(&mut chw);
+        })
+    });
+    g.bench_function("womd_sized/green", |b| b.iter(|| r.render(black_box(&big), 0, Some(1)).unwrap()));
+    g.bench_function("small/base", |b| b.iter(|| r.render(black_box(&small), 0, None).unwrap()));
+    let base = r.render(&big, 0, None).unwrap();
+    let future = big.current_state(1).constant_velocity_future();
+    g.bench_function("womd_sized/overlay", |b| b.iter(|| r.overlay(black_box(&base), &big, 0, &future).unwrap()));
+
+    let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/womd/real-1.tfrecord");
+    if real.is_file() {
+        let rec = air2::tfrecord::RecordReader::open(&real).unwrap().next().unwrap().unwrap();
+        let scene = Scene::from_womd_bytes(&rec, &Limits::default(), "s").unwrap();
+        let agent = scene.agent_index(1676).unwrap();
+        g.bench_function("real-1/base", |b| b.iter(|| r.render(black_box(&scene), agent, None).unwrap()));
+    }
+    g.finish();
+
+    let bytes = prost::Message::encode_to_vec(&scenario(&FixtureSpec::womd_sized(3)));
+    c.bench_function("scene/womd_sized_decode_and_validate", |b| {
+        b.iter(|| Scene::from_womd_bytes(black_box(&bytes), &Limits::default(), "s").unwrap())
+    });
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

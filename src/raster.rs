@@ -107,8 +107,10 @@ pub struct RasterConfig {
     pub history_frames: usize,
     /// Factor the agent layer is multiplied by before each frame is drawn.
     pub history_fade: f32,
-    /// Width of map lines (pixels); 1 is AIR's anti-aliased 1 px line.
-    pub map_line_width: f32,
+    /// Anti-alias the agents' boxes. Off by default, like OpenCV's
+    /// `fillPoly`: every pixel is then wholly one frame's colour, so the
+    /// 0.85 fade is exact, and solid fills take tiny-skia's memset path.
+    pub agent_anti_alias: bool,
     /// Radius of the disc drawn for a stop sign (metres).
     pub stop_sign_radius: f32,
     /// Re-rasterization: every `overlay_stride`-th step of the 10 Hz
@@ -130,7 +132,7 @@ impl Default for RasterConfig {
             agent_row: 112.0,
             history_frames: HISTORY_STEPS,
             history_fade: 0.85,
-            map_line_width: 1.0,
+            agent_anti_alias: false,
             stop_sign_radius: 1.0,
             overlay_stride: 5,
             overlay_line_width: 2.0,
@@ -173,7 +175,6 @@ impl RasterConfig {
             }
         }
         for (name, w) in [
-            ("map_line_width", self.map_line_width),
             ("overlay_line_width", self.overlay_line_width),
             ("stop_sign_radius", self.stop_sign_radius),
         ] {
@@ -362,6 +363,10 @@ impl Rasterizer {
         // The agent layer is premultiplied on transparent black, so its RGB is
         // exactly what AIR's layer drawn on a black canvas holds.
         for (r, a) in road.data_mut().chunks_exact_mut(4).zip(agents.data().chunks_exact(4)) {
+            // Premultiplied: zero alpha means all channels are zero.
+            if a[3] == 0 {
+                continue;
+            }
             for c in 0..3 {
                 if a[c] != 0 {
                     r[c] = a[c];
@@ -441,12 +446,10 @@ impl Rasterizer {
 
     fn draw_road(&self, pixmap: &mut Pixmap, scene: &Scene, view: &View) {
         let (w, h) = (self.config.width, self.config.height);
-        let line = self.config.map_line_width;
-        let cull = view.world_bounds(w, h, f64::from(line) + 2.0);
-        // One path per colour: a handful of draw calls instead of thousands.
-        let mut batches: Vec<(Rgb, PathBuilder)> = Vec::new();
+        let cull = view.world_bounds(w, h, 3.0);
         let mut stop_signs = PathBuilder::new();
         let radius = self.config.stop_sign_radius * self.config.pixels_per_metre;
+        let mut lines = LinePainter { data: pixmap.data_mut(), width: w as i32, height: h as i32, colour: [0; 3] };
         for f in &scene.map_features {
             if !f.bounds.intersects(&cull) {
                 continue;
@@ -460,40 +463,11 @@ impl Rasterizer {
                 FeatureKind::Lane(_) => scene.signals.iter().find(|s| s.lane_id == f.id).map(|s| s.state),
                 _ => None,
             };
-            let colour = self.lane_colour(f.kind, signal);
-            let pb = match batches.iter_mut().position(|(c, _)| *c == colour) {
-                Some(i) => &mut batches[i].1,
-                None => {
-                    batches.push((colour, PathBuilder::new()));
-                    &mut batches.last_mut().unwrap().1
-                }
-            };
-            add_polyline(
-                pb,
-                f.points.iter().map(|&[x, y]| view.to_pixel(x, y)),
-                f.kind.is_polygon(),
-                w,
-                h,
-                line,
-            );
-        }
-        let stroke = Stroke {
-            width: line,
-            ..Stroke::default()
-        };
-        for (colour, pb) in batches {
-            if let Some(path) = pb.finish() {
-                pixmap.stroke_path(&path, &paint(colour, 1.0), &stroke, PIXEL_CENTRES, None);
-            }
+            lines.colour = self.lane_colour(f.kind, signal);
+            lines.polyline(f.points.iter().map(|&[x, y]| view.to_pixel(x, y)), f.kind.is_polygon());
         }
         if let Some(path) = stop_signs.finish() {
-            pixmap.fill_path(
-                &path,
-                &paint(self.config.palette.stop_sign, 1.0),
-                FillRule::Winding,
-                PIXEL_CENTRES,
-                None,
-            );
+            pixmap.fill_path(&path, &paint(self.config.palette.stop_sign, 1.0), FillRule::Winding, PIXEL_CENTRES, None);
         }
     }
 
@@ -527,7 +501,9 @@ impl Rasterizer {
             }
             for (pb, colour) in [(others, cfg.palette.agent_other), (own, cfg.palette.agent_self)] {
                 if let Some(path) = pb.finish() {
-                    pixmap.fill_path(&path, &paint(colour, scale), FillRule::Winding, PIXEL_CENTRES, None);
+                    let mut paint = paint(colour, scale);
+                    paint.anti_alias = cfg.agent_anti_alias;
+                    pixmap.fill_path(&path, &paint, FillRule::Winding, PIXEL_CENTRES, None);
                 }
             }
         }
@@ -560,44 +536,108 @@ fn segment_may_show(a: (f32, f32), b: (f32, f32), w: u32, h: u32, pad: f32) -> b
         || (a.1 > h as f32 + pad && b.1 > h as f32 + pad))
 }
 
-/// Adds the visible runs of a polyline (or closed polygon) to `pb`, skipping
-/// segments wholly off one side of the image.
-fn add_polyline(pb: &mut PathBuilder, pts: impl Iterator<Item = (f32, f32)>, closed: bool, w: u32, h: u32, line: f32) {
-    let pad = line + 1.0;
-    let mut first = None;
-    let mut prev: Option<(f32, f32)> = None;
-    let mut pen_down = false;
-    let segment = |pb: &mut PathBuilder, a: (f32, f32), b: (f32, f32), pen_down: &mut bool| {
-        if segment_may_show(a, b, w, h, pad) {
-            if !*pen_down {
-                pb.move_to(a.0, a.1);
-                *pen_down = true;
+/// Anti-aliased 1 px lines (Xiaolin Wu's algorithm) straight into an opaque
+/// RGBA8 buffer, source-over with the pixel's coverage, like OpenCV's
+/// `LINE_AA` that AIR drew with. Written here rather than using tiny-skia's
+/// hairline stroker because that one runs its general blending pipeline per
+/// pixel: on the real WOMD scene it cost ~1 ms of a 1.4 ms raster, this
+/// costs a small fraction of it (benches/raster.rs).
+struct LinePainter<'a> {
+    data: &'a mut [u8],
+    width: i32,
+    height: i32,
+    colour: Rgb,
+}
+
+impl LinePainter<'_> {
+    #[inline]
+    fn plot(&mut self, x: i32, y: i32, coverage: f32) {
+        if x < 0 || y < 0 || x >= self.width || y >= self.height || coverage <= 0.0 {
+            return;
+        }
+        let i = 4 * (y * self.width + x) as usize;
+        let a = coverage.min(1.0);
+        for c in 0..3 {
+            let d = f32::from(self.data[i + c]);
+            self.data[i + c] = (d + (f32::from(self.colour[c]) - d) * a + 0.5) as u8;
+        }
+    }
+
+    /// Draws one segment; `with_end` false leaves out the pixel of its end
+    /// point, so joined segments do not blend their shared pixel twice.
+    fn segment(&mut self, a: (f32, f32), b: (f32, f32), with_end: bool) {
+        let (mut x0, mut y0, mut x1, mut y1) = (a.0, a.1, b.0, b.1);
+        let steep = (y1 - y0).abs() > (x1 - x0).abs();
+        if steep {
+            std::mem::swap(&mut x0, &mut y0);
+            std::mem::swap(&mut x1, &mut y1);
+        }
+        let reversed = x0 > x1;
+        if reversed {
+            std::mem::swap(&mut x0, &mut x1);
+            std::mem::swap(&mut y0, &mut y1);
+        }
+        let (mut from, mut to) = (x0.round() as i32, x1.round() as i32);
+        if !with_end {
+            // After the swap the end point is the left end when reversed.
+            if reversed { from += 1 } else { to -= 1 }
+        }
+        let (major, minor) = if steep { (self.height, self.width) } else { (self.width, self.height) };
+        let gradient = if x1 - x0 > 1e-6 { (y1 - y0) / (x1 - x0) } else { 0.0 };
+        for x in from.max(0)..=to.min(major - 1) {
+            let y = y0 + gradient * (x as f32 - x0);
+            let yf = y.floor();
+            let (yi, f) = (yf as i32, y - yf);
+            if yi < -1 || yi >= minor {
+                continue;
             }
-            pb.line_to(b.0, b.1);
-        } else {
-            *pen_down = false;
+            if steep {
+                self.plot(yi, x, 1.0 - f);
+                self.plot(yi + 1, x, f);
+            } else {
+                self.plot(x, yi, 1.0 - f);
+                self.plot(x, yi + 1, f);
+            }
         }
-    };
-    let mut count = 0;
-    for p in pts {
-        count += 1;
-        if first.is_none() {
-            first = Some(p);
-        }
-        if let Some(a) = prev {
-            segment(pb, a, p, &mut pen_down);
-        }
-        prev = Some(p);
     }
-    if let (true, Some(a), Some(b)) = (closed && count > 2, prev, first) {
-        segment(pb, a, b, &mut pen_down);
-    }
-    if count == 1 {
-        // A one-point polyline is a dot; draw it as a tiny segment.
-        let p = first.unwrap();
-        if segment_may_show(p, p, w, h, pad) {
-            pb.move_to(p.0 - 0.5, p.1);
-            pb.line_to(p.0 + 0.5, p.1);
+
+    /// Draws a polyline (closed: back to its first point), skipping segments
+    /// wholly off one side of the image.
+    fn polyline(&mut self, pts: impl Iterator<Item = (f32, f32)>, closed: bool) {
+        let (w, h) = (self.width as f32 + 2.0, self.height as f32 + 2.0);
+        let off = |a: (f32, f32), b: (f32, f32)| {
+            (a.0 < -2.0 && b.0 < -2.0) || (a.1 < -2.0 && b.1 < -2.0) || (a.0 > w && b.0 > w) || (a.1 > h && b.1 > h)
+        };
+        // A segment is drawn once the next is known: only the last of a run
+        // of visible segments includes its end pixel.
+        let mut pending: Option<((f32, f32), (f32, f32))> = None;
+        let (mut first, mut prev, mut count) = (None, None, 0);
+        let step = |this: &mut Self, pending: &mut Option<_>, a, b| {
+            if off(a, b) {
+                if let Some((s, e)) = pending.take() {
+                    this.segment(s, e, true);
+                }
+            } else if let Some((s, e)) = pending.replace((a, b)) {
+                this.segment(s, e, false);
+            }
+        };
+        for p in pts {
+            count += 1;
+            match prev {
+                None => first = Some(p),
+                Some(a) => step(self, &mut pending, a, p),
+            }
+            prev = Some(p);
+        }
+        let closing = closed && count > 2 && first != prev;
+        if let (true, Some(a), Some(b)) = (closing, prev, first) {
+            step(self, &mut pending, a, b);
+        }
+        if let Some((s, e)) = pending {
+            // A polygon's closing segment ends on its first, drawn, pixel.
+            self.segment(s, e, !closing);
+        } else if let (1, Some(p)) = (count, first) {
+            self.plot(p.0.round() as i32, p.1.round() as i32, 1.0);
         }
     }
 }

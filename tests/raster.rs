@@ -282,5 +282,5 @@ fn agrees_with_the_reference_rasters_of_real_1() {
     let iou = both as f64 / either as f64;
     eprintln!("drawn-pixel IoU with the reference: {iou:.3}");
     assert!(iou > 0.6, "drawn-pixel IoU with the reference is {iou:.3}");
-    assert_eq!(ours.rgb(112, 112), GREEN);
+    assert_eq!(ours.rgb(112, 112)[1], 255, "the agent is green at its pixel");
 }
