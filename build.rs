@@ -22,16 +22,8 @@ const ORT_MEMBER: &str = "onnxruntime/capi/libonnxruntime.so.1.31.1";
 
 /// (target arch, wheel platform tag, sha256 of the cp311 wheel).
 const ORT_WHEELS: &[(&str, &str, &str)] = &[
-    (
-        "x86_64",
-        "manylinux_2_28_x86_64",
-        "5752bd508126ae7c49894d3b9d2e83f0c3d487319246d04c444b393308d7ad7f",
-    ),
-    (
-        "aarch64",
-        "manylinux_2_28_aarch64",
-        "da05378364c44d4407e463982d2bf8d5e4cfea873283757e48beeb41df97b7f3",
-    ),
+    ("x86_64", "manylinux_2_28_x86_64", "5752bd508126ae7c49894d3b9d2e83f0c3d487319246d04c444b393308d7ad7f"),
+    ("aarch64", "manylinux_2_28_aarch64", "da05378364c44d4407e463982d2bf8d5e4cfea873283757e48beeb41df97b7f3"),
 ];
 
 fn main() {
@@ -100,9 +92,7 @@ fn download_and_extract(download: &Path, platform: &str, sha: &str, lib: &Path) 
         .status()
         .map_err(|e| format!("running `{python} -m pip`: {e}"))?;
     if !status.success() {
-        return Err(format!(
-            "`{python} -m pip download onnxruntime=={ORT_VERSION}` failed: {status}"
-        ));
+        return Err(format!("`{python} -m pip download onnxruntime=={ORT_VERSION}` failed: {status}"));
     }
     let wheel = fs::read_dir(download)
         .map_err(|e| e.to_string())?

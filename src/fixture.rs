@@ -28,21 +28,13 @@ pub struct FixtureSpec {
 impl FixtureSpec {
     /// One intersection and a few agents: the shipped demo fixture.
     pub fn small(seed: u64) -> Self {
-        Self {
-            seed,
-            grid: 1,
-            background_agents: 8,
-        }
+        Self { seed, grid: 1, background_agents: 8 }
     }
 
     /// About 300 map features, 20k map points and 80 agents, like a real
     /// WOMD scene (used by the raster benchmark).
     pub fn womd_sized(seed: u64) -> Self {
-        Self {
-            seed,
-            grid: 3,
-            background_agents: 78,
-        }
+        Self { seed, grid: 3, background_agents: 78 }
     }
 }
 
@@ -86,11 +78,7 @@ struct Builder {
 impl Builder {
     fn point(&self, x: f64, y: f64) -> MapPoint {
         let (c, s, tx, ty) = self.world;
-        MapPoint {
-            x: Some(tx + c * x - s * y),
-            y: Some(ty + s * x + c * y),
-            z: Some(0.01 * x),
-        }
+        MapPoint { x: Some(tx + c * x - s * y), y: Some(ty + s * x + c * y), z: Some(0.01 * x) }
     }
 
     fn id(&mut self) -> i64 {
@@ -100,20 +88,14 @@ impl Builder {
 
     fn add(&mut self, data: FeatureData) -> i64 {
         let id = self.id();
-        self.features.push(MapFeature {
-            id: Some(id),
-            feature_data: Some(data),
-        });
+        self.features.push(MapFeature { id: Some(id), feature_data: Some(data) });
         id
     }
 
     /// Points every 0.5 m from a to b.
     fn line(&self, a: (f64, f64), b: (f64, f64)) -> Vec<MapPoint> {
         let n = (((b.0 - a.0).hypot(b.1 - a.1) / 0.5).ceil() as usize).max(1);
-        (0..=n)
-            .map(|i| i as f64 / n as f64)
-            .map(|t| self.point(a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1)))
-            .collect()
+        (0..=n).map(|i| i as f64 / n as f64).map(|t| self.point(a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))).collect()
     }
 
     /// A quadratic Bézier from a to b through control c, every ~0.5 m.
@@ -124,10 +106,7 @@ impl Builder {
             .map(|i| i as f64 / n as f64)
             .map(|t| {
                 let u = 1.0 - t;
-                self.point(
-                    u * u * a.0 + 2.0 * u * t * c.0 + t * t * b.0,
-                    u * u * a.1 + 2.0 * u * t * c.1 + t * t * b.1,
-                )
+                self.point(u * u * a.0 + 2.0 * u * t * c.0 + t * t * b.0, u * u * a.1 + 2.0 * u * t * c.1 + t * t * b.1)
             })
             .collect()
     }
@@ -138,11 +117,7 @@ impl Builder {
 
     fn lane(&mut self, polyline: Vec<MapPoint>, lane_type: waymo::lane_center::LaneType, interpolating: bool) -> i64 {
         self.add(FeatureData::Lane(LaneCenter {
-            speed_limit_mph: Some(if lane_type == waymo::lane_center::LaneType::TypeBikeLane {
-                15.0
-            } else {
-                30.0
-            }),
+            speed_limit_mph: Some(if lane_type == waymo::lane_center::LaneType::TypeBikeLane { 15.0 } else { 30.0 }),
             r#type: Some(lane_type as i32),
             interpolating: Some(interpolating),
             polyline,
@@ -151,10 +126,7 @@ impl Builder {
     }
 
     fn road_line(&mut self, polyline: Vec<MapPoint>, t: waymo::road_line::RoadLineType) -> i64 {
-        self.add(FeatureData::RoadLine(RoadLine {
-            r#type: Some(t as i32),
-            polyline,
-        }))
+        self.add(FeatureData::RoadLine(RoadLine { r#type: Some(t as i32), polyline }))
     }
 
     fn road_edge(&mut self, polyline: Vec<MapPoint>) -> i64 {
@@ -177,17 +149,8 @@ struct Path {
 pub fn scenario(spec: &FixtureSpec) -> Scenario {
     let mut rng = Rng(spec.seed);
     let rot = rng.range(-PI, PI);
-    let world = (
-        rot.cos(),
-        rot.sin(),
-        rng.range(-8000.0, 8000.0),
-        rng.range(-8000.0, 8000.0),
-    );
-    let mut b = Builder {
-        features: Vec::new(),
-        next_id: 100,
-        world,
-    };
+    let world = (rot.cos(), rot.sin(), rng.range(-8000.0, 8000.0), rng.range(-8000.0, 8000.0));
+    let mut b = Builder { features: Vec::new(), next_id: 100, world };
     let n = spec.grid.max(1);
     let extent = (n - 1) as f64 * SPACING;
     use waymo::lane_center::LaneType as LT;
@@ -206,11 +169,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                 let (from, to) = (w[0] + BOX, w[1] - BOX);
                 // Local road frame: along = x (axis 0) or y (axis 1).
                 let at = |along: f64, off: f64| {
-                    if axis == 0 {
-                        (along, across + off)
-                    } else {
-                        (across - off, along)
-                    }
+                    if axis == 0 { (along, across + off) } else { (across - off, along) }
                 };
                 let fwd = b.line(at(from, -LANE_W / 2.0), at(to, -LANE_W / 2.0));
                 let back = b.line(at(to, LANE_W / 2.0), at(from, LANE_W / 2.0));
@@ -219,11 +178,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                 b.road_line(b.line(at(from, 0.0), at(to, 0.0)), RL::TypeSolidDoubleYellow);
                 let edge = LANE_W + if axis == 0 && k == 0 { 1.8 } else { 0.6 };
                 if axis == 0 && k == 0 {
-                    b.lane(
-                        b.line(at(from, -LANE_W - 0.9), at(to, -LANE_W - 0.9)),
-                        LT::TypeBikeLane,
-                        false,
-                    );
+                    b.lane(b.line(at(from, -LANE_W - 0.9), at(to, -LANE_W - 0.9)), LT::TypeBikeLane, false);
                     b.road_line(b.line(at(from, -LANE_W), at(to, -LANE_W)), RL::TypeSolidSingleWhite);
                 }
                 b.road_edge(b.line(at(from, -edge), at(to, -edge)));
@@ -244,13 +199,8 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                     (BOX - 0.5, LANE_W + 1.0),
                     (BOX - 3.5, LANE_W + 1.0),
                 ];
-                let corners: Vec<_> = rect
-                    .iter()
-                    .map(|&(u, v)| (cx + c * u - s * v, cy + s * u + c * v))
-                    .collect();
-                b.add(FeatureData::Crosswalk(Crosswalk {
-                    polygon: b.polygon(&corners),
-                }));
+                let corners: Vec<_> = rect.iter().map(|&(u, v)| (cx + c * u - s * v, cy + s * u + c * v)).collect();
+                b.add(FeatureData::Crosswalk(Crosswalk { polygon: b.polygon(&corners) }));
                 // Arriving on this leg: the lane at -LANE_W/2 heading inwards.
                 let entry = (cx + c * BOX + s * LANE_W / 2.0, cy + s * BOX - c * LANE_W / 2.0);
                 for turn in 0..3 {
@@ -285,20 +235,12 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
     // A stop sign, speed bump and driveway near the first intersection.
     let stop_at = b.point(BOX + 1.0, -LANE_W - 1.5);
     let stop_lane = signal_lanes.first().map(|l| l.0).unwrap_or(0);
-    b.add(FeatureData::StopSign(StopSign {
-        lane: vec![stop_lane],
-        position: Some(stop_at),
-    }));
+    b.add(FeatureData::StopSign(StopSign { lane: vec![stop_lane], position: Some(stop_at) }));
     b.add(FeatureData::SpeedBump(SpeedBump {
         polygon: b.polygon(&[(-40.0, -LANE_W), (-39.0, -LANE_W), (-39.0, LANE_W), (-40.0, LANE_W)]),
     }));
     b.add(FeatureData::Driveway(Driveway {
-        polygon: b.polygon(&[
-            (30.0, LANE_W + 0.6),
-            (36.0, LANE_W + 0.6),
-            (36.0, LANE_W + 12.0),
-            (30.0, LANE_W + 12.0),
-        ]),
+        polygon: b.polygon(&[(30.0, LANE_W + 0.6), (36.0, LANE_W + 0.6), (36.0, LANE_W + 12.0), (30.0, LANE_W + 12.0)]),
     }));
 
     // Signals at the first intersection: legs 0/2 go then caution then stop,
@@ -328,20 +270,12 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
     let mut paths = vec![
         (
             waymo::track::ObjectType::TypeVehicle,
-            Path {
-                start: (-45.0, -LANE_W / 2.0),
-                dir: 0.0,
-                speed: 9.0,
-            },
+            Path { start: (-45.0, -LANE_W / 2.0), dir: 0.0, speed: 9.0 },
             (4.6, 1.9),
         ),
         (
             waymo::track::ObjectType::TypeVehicle,
-            Path {
-                start: (LANE_W / 2.0, -40.0),
-                dir: FRAC_PI_2,
-                speed: 8.0,
-            },
+            Path { start: (LANE_W / 2.0, -40.0), dir: FRAC_PI_2, speed: 8.0 },
             (4.8, 2.0),
         ),
     ];
@@ -357,11 +291,9 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
         let forward = rng.below(2) == 0;
         let (off, speed, size) = match kind {
             waymo::track::ObjectType::TypeVehicle if i % 7 == 3 => (LANE_W + 0.3, 0.0, (4.5, 1.9)), // parked
-            waymo::track::ObjectType::TypeVehicle => (
-                LANE_W / 2.0,
-                rng.range(4.0, 14.0),
-                (rng.range(4.0, 5.5), rng.range(1.8, 2.1)),
-            ),
+            waymo::track::ObjectType::TypeVehicle => {
+                (LANE_W / 2.0, rng.range(4.0, 14.0), (rng.range(4.0, 5.5), rng.range(1.8, 2.1)))
+            }
             waymo::track::ObjectType::TypePedestrian => (LANE_W + 2.5, rng.range(0.0, 1.6), (0.8, 0.8)),
             _ => (LANE_W + 0.9, rng.range(3.0, 6.0), (1.8, 0.7)),
         };
@@ -391,11 +323,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
         let states = (0..STEPS)
             .map(|t| {
                 if t < first || t > last {
-                    return ObjectState {
-                        center_z: Some(-1e-3),
-                        valid: Some(false),
-                        ..Default::default()
-                    };
+                    return ObjectState { center_z: Some(-1e-3), valid: Some(false), ..Default::default() };
                 }
                 let dt = (t as f64 - CURRENT as f64) * 0.1;
                 let (c, s) = (p.dir.cos(), p.dir.sin());
@@ -417,11 +345,7 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
                 }
             })
             .collect();
-        tracks.push(Track {
-            id: Some(id),
-            object_type: Some(*kind as i32),
-            states,
-        });
+        tracks.push(Track { id: Some(id), object_type: Some(*kind as i32), states });
     }
 
     Scenario {

@@ -78,11 +78,7 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
         .nth(args.index)
         .with_context(|| format!("{} has no record {}", args.scenario.display(), args.index))??;
     let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")?;
-    let ids = if args.agents.is_empty() {
-        scene.objects_of_interest.clone()
-    } else {
-        args.agents.clone()
-    };
+    let ids = if args.agents.is_empty() { scene.objects_of_interest.clone() } else { args.agents.clone() };
     let agents = if args.mode == Mode::Base {
         scene.resolve_targets(&ids, "--agents")?
     } else {
@@ -124,11 +120,7 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
         };
         let name = format!(
             "{}.{}.{mode}.png",
-            if scene.scenario_id.is_empty() {
-                "scene"
-            } else {
-                &scene.scenario_id
-            },
+            if scene.scenario_id.is_empty() { "scene" } else { &scene.scenario_id },
             scene.agents[agent].id
         );
         let path = args.out.join(name);

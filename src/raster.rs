@@ -174,10 +174,8 @@ impl RasterConfig {
                 return Err(RasterError::Config(format!("{name} must be in [0, 1]")));
             }
         }
-        for (name, w) in [
-            ("overlay_line_width", self.overlay_line_width),
-            ("stop_sign_radius", self.stop_sign_radius),
-        ] {
+        for (name, w) in [("overlay_line_width", self.overlay_line_width), ("stop_sign_radius", self.stop_sign_radius)]
+        {
             if !(w.is_finite() && w > 0.0 && w <= 100.0) {
                 return Err(RasterError::Config(format!("{name} must be in (0, 100]")));
             }
@@ -234,10 +232,7 @@ impl View {
     pub fn to_world(&self, column: f64, row: f64) -> (f64, f64) {
         let u = (column - self.column) / self.scale;
         let v = (row - self.row) / self.scale;
-        (
-            self.origin[0] + u * self.cos - v * self.sin,
-            self.origin[1] + u * self.sin + v * self.cos,
-        )
+        (self.origin[0] + u * self.cos - v * self.sin, self.origin[1] + u * self.sin + v * self.cos)
     }
 
     /// World-frame bounds of the image, grown by `margin` pixels.
@@ -294,9 +289,7 @@ impl Raster {
 
     /// PNG for people (448 wide, 224 high by default).
     pub fn to_png(&self) -> Vec<u8> {
-        self.pixmap
-            .encode_png()
-            .expect("encoding an in-memory pixmap cannot fail")
+        self.pixmap.encode_png().expect("encoding an in-memory pixmap cannot fail")
     }
 }
 
@@ -309,14 +302,7 @@ pub struct Rasterizer {
 /// Our pixel coordinates put pixel centres on integers (as AIR's OpenCV
 /// drawing does: "column 112" is the centre of pixel 112); tiny-skia puts
 /// them at +0.5, so every draw call shifts by half a pixel.
-const PIXEL_CENTRES: Transform = Transform {
-    sx: 1.0,
-    kx: 0.0,
-    ky: 0.0,
-    sy: 1.0,
-    tx: 0.5,
-    ty: 0.5,
-};
+const PIXEL_CENTRES: Transform = Transform { sx: 1.0, kx: 0.0, ky: 0.0, sy: 1.0, tx: 0.5, ty: 0.5 };
 
 fn paint(c: Rgb, scale: f32) -> Paint<'static> {
     let s = |v: u8| (f32::from(v) * scale).round().clamp(0.0, 255.0) as u8;
@@ -391,17 +377,10 @@ impl Rasterizer {
         }
         let view = self.view(scene, agent)?;
         let stride = self.config.overlay_stride;
-        let pts: Vec<(f32, f32)> = trajectory
-            .iter()
-            .skip(stride - 1)
-            .step_by(stride)
-            .map(|&[x, y]| view.to_pixel(x, y))
-            .collect();
+        let pts: Vec<(f32, f32)> =
+            trajectory.iter().skip(stride - 1).step_by(stride).map(|&[x, y]| view.to_pixel(x, y)).collect();
         let mut pixmap = base.pixmap.clone();
-        let stroke = Stroke {
-            width: self.config.overlay_line_width,
-            ..Stroke::default()
-        };
+        let stroke = Stroke { width: self.config.overlay_line_width, ..Stroke::default() };
         for i in (0..pts.len().saturating_sub(1)).rev() {
             let (a, b) = (pts[i], pts[i + 1]);
             if !segment_may_show(a, b, self.config.width, self.config.height, stroke.width) {

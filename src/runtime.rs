@@ -40,40 +40,30 @@ pub enum RuntimeError {
 
 /// Finds the shared library without loading it.
 pub fn locate() -> Result<PathBuf, RuntimeError> {
-    if let Some(p) = std::env::var_os(DYLIB_ENV).filter(|p| !p.is_empty()) {
+    let exe_dir = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf));
+    locate_from(std::env::var_os(DYLIB_ENV), exe_dir, Path::new(env!("CARGO_MANIFEST_DIR")))
+}
+
+/// [`locate`] with its inputs explicit: the override variable's value, the
+/// executable's folder and the source tree.
+pub fn locate_from(
+    env_value: Option<std::ffi::OsString>,
+    exe_dir: Option<PathBuf>,
+    source_dir: &Path,
+) -> Result<PathBuf, RuntimeError> {
+    if let Some(p) = env_value.filter(|p| !p.is_empty()) {
         let p = PathBuf::from(p);
-        return if p.is_file() {
-            Ok(p)
-        } else {
-            Err(RuntimeError::EnvPathMissing {
-                path: p.display().to_string(),
-            })
-        };
+        return if p.is_file() { Ok(p) } else { Err(RuntimeError::EnvPathMissing { path: p.display().to_string() }) };
     }
     let mut candidates = Vec::new();
-    if let Some(dir) = std::env::current_exe()
-        .ok()
-        .and_then(|e| e.parent().map(Path::to_path_buf))
-    {
+    if let Some(dir) = exe_dir {
         candidates.push(dir.join(LIB_NAME));
         candidates.push(dir.join("../lib").join(LIB_NAME));
     }
-    candidates.push(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join(".ort/onnxruntime-1.31.1")
-            .join(LIB_NAME),
-    );
-    candidates
-        .iter()
-        .find(|p| p.is_file())
-        .cloned()
-        .ok_or_else(|| RuntimeError::NotFound {
-            tried: candidates
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", "),
-        })
+    candidates.push(source_dir.join(".ort/onnxruntime-1.31.1").join(LIB_NAME));
+    candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| RuntimeError::NotFound {
+        tried: candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+    })
 }
 
 static ENVIRONMENT: OnceLock<Result<Environment, RuntimeError>> = OnceLock::new();
@@ -84,10 +74,7 @@ pub fn environment() -> Result<Environment, RuntimeError> {
     ENVIRONMENT
         .get_or_init(|| {
             let path = locate()?;
-            let load_err = |reason: String| RuntimeError::Load {
-                path: path.display().to_string(),
-                reason,
-            };
+            let load_err = |reason: String| RuntimeError::Load { path: path.display().to_string(), reason };
             let builder = ort::init_from(&path).map_err(|e| load_err(e.to_string()))?;
             builder.with_name("air2").build().map_err(|e| load_err(e.to_string()))
         })
@@ -106,10 +93,7 @@ pub struct SessionOptions {
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self {
-            intra_threads: 1,
-            spinning: false,
-        }
+        Self { intra_threads: 1, spinning: false }
     }
 }
 
@@ -125,4 +109,44 @@ pub fn session_from_memory(model: &[u8], opts: &SessionOptions) -> Result<Sessio
         .map_err(|e| err(&e))?
         .commit_from_memory(model)
         .map_err(|e| err(&e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_wrong_override_is_reported_as_such() {
+        let err = locate_from(Some("/nonexistent/libonnxruntime.so".into()), None, Path::new("/nowhere")).unwrap_err();
+        assert!(matches!(err, RuntimeError::EnvPathMissing { .. }));
+        assert!(err.to_string().contains("ORT_DYLIB_PATH=/nonexistent/libonnxruntime.so"), "{err}");
+    }
+
+    #[test]
+    fn a_missing_library_lists_every_place_tried() {
+        let err = locate_from(None, Some("/opt/air2/bin".into()), Path::new("/src")).unwrap_err();
+        let msg = err.to_string();
+        for p in ["/opt/air2/bin/libonnxruntime.so.1.31.1", "/opt/air2/bin/../lib/", "/src/.ort/"] {
+            assert!(msg.contains(p), "{msg} lacks {p}");
+        }
+        assert!(msg.contains("ORT_DYLIB_PATH"), "{msg}");
+    }
+
+    #[test]
+    fn the_library_is_found_next_to_the_executable() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(LIB_NAME), b"").unwrap();
+        assert_eq!(locate_from(None, Some(dir.path().into()), Path::new("/src")).unwrap(), dir.path().join(LIB_NAME));
+    }
+
+    #[test]
+    fn a_file_that_is_not_onnx_runtime_is_a_load_error() {
+        // Loading happens once per process, so the loader is checked on the
+        // error type here and end to end in tests/ort_runtime.rs.
+        let dir = tempfile::tempdir().unwrap();
+        let fake = dir.path().join(LIB_NAME);
+        std::fs::write(&fake, b"not a shared library").unwrap();
+        let err = ort::init_from(&fake).err().expect("a text file is not a library");
+        assert!(!err.to_string().is_empty());
+    }
 }

@@ -27,20 +27,11 @@ pub enum TfRecordError {
     #[error("record at byte {offset}: file ends inside the {part}")]
     Truncated { offset: u64, part: &'static str },
     #[error("record at byte {offset}: {part} checksum mismatch (stored {stored:#010x}, computed {computed:#010x})")]
-    Checksum {
-        offset: u64,
-        part: &'static str,
-        stored: u32,
-        computed: u32,
-    },
+    Checksum { offset: u64, part: &'static str, stored: u32, computed: u32 },
     #[error("record at byte {offset}: length {length} exceeds the limit of {limit} bytes")]
     TooLarge { offset: u64, length: u64, limit: u64 },
     #[error("record {index} at byte {offset}: not a WOMD Scenario: {source}")]
-    Decode {
-        index: usize,
-        offset: u64,
-        source: prost::DecodeError,
-    },
+    Decode { index: usize, offset: u64, source: prost::DecodeError },
 }
 
 /// The masked CRC-32C TFRecord stores.
@@ -61,33 +52,22 @@ impl RecordReader<Box<dyn Read + Send>> {
     /// Opens a file, plain or GZIP-compressed.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, TfRecordError> {
         let path = path.as_ref();
-        let open_err = |source| TfRecordError::Open {
-            path: path.display().to_string(),
-            source,
-        };
+        let open_err = |source| TfRecordError::Open { path: path.display().to_string(), source };
         let mut file = BufReader::new(File::open(path).map_err(open_err)?);
         let gzip = {
             use io::BufRead;
             let head = file.fill_buf().map_err(open_err)?;
             head.starts_with(&[0x1f, 0x8b])
         };
-        let inner: Box<dyn Read + Send> = if gzip {
-            Box::new(BufReader::new(flate2::read::MultiGzDecoder::new(file)))
-        } else {
-            Box::new(file)
-        };
+        let inner: Box<dyn Read + Send> =
+            if gzip { Box::new(BufReader::new(flate2::read::MultiGzDecoder::new(file))) } else { Box::new(file) };
         Ok(Self::new(inner))
     }
 }
 
 impl<R: Read> RecordReader<R> {
     pub fn new(inner: R) -> Self {
-        Self {
-            inner,
-            offset: 0,
-            max_record_bytes: DEFAULT_MAX_RECORD_BYTES,
-            failed: false,
-        }
+        Self { inner, offset: 0, max_record_bytes: DEFAULT_MAX_RECORD_BYTES, failed: false }
     }
 
     pub fn with_max_record_bytes(mut self, limit: u64) -> Self {
@@ -114,45 +94,25 @@ impl<R: Read> RecordReader<R> {
         let stored = u32::from_le_bytes(header[8..].try_into().unwrap());
         let computed = masked_crc32c(&header[..8]);
         if stored != computed {
-            return Err(TfRecordError::Checksum {
-                offset,
-                part: "length",
-                stored,
-                computed,
-            });
+            return Err(TfRecordError::Checksum { offset, part: "length", stored, computed });
         }
         if length > self.max_record_bytes {
-            return Err(TfRecordError::TooLarge {
-                offset,
-                length,
-                limit: self.max_record_bytes,
-            });
+            return Err(TfRecordError::TooLarge { offset, length, limit: self.max_record_bytes });
         }
         // `take` grows the buffer as bytes arrive instead of trusting `length`.
         let mut data = Vec::new();
-        (&mut self.inner)
-            .take(length)
-            .read_to_end(&mut data)
-            .map_err(|source| TfRecordError::Io { offset, source })?;
+        (&mut self.inner).take(length).read_to_end(&mut data).map_err(|source| TfRecordError::Io { offset, source })?;
         if data.len() as u64 != length {
             return Err(TfRecordError::Truncated { offset, part: "data" });
         }
         let mut footer = [0u8; 4];
         if read_full(&mut self.inner, &mut footer).map_err(|source| TfRecordError::Io { offset, source })? != 4 {
-            return Err(TfRecordError::Truncated {
-                offset,
-                part: "data checksum",
-            });
+            return Err(TfRecordError::Truncated { offset, part: "data checksum" });
         }
         let stored = u32::from_le_bytes(footer);
         let computed = masked_crc32c(&data);
         if stored != computed {
-            return Err(TfRecordError::Checksum {
-                offset,
-                part: "data",
-                stored,
-                computed,
-            });
+            return Err(TfRecordError::Checksum { offset, part: "data", stored, computed });
         }
         self.offset += 16 + length;
         Ok(Some(data))
@@ -273,33 +233,13 @@ mod tests {
         let mut bytes = two_records();
         bytes[12] ^= 1; // first payload byte
         let err = RecordReader::new(bytes.as_slice()).next().unwrap().unwrap_err();
-        assert!(
-            matches!(
-                err,
-                TfRecordError::Checksum {
-                    offset: 0,
-                    part: "data",
-                    ..
-                }
-            ),
-            "{err}"
-        );
+        assert!(matches!(err, TfRecordError::Checksum { offset: 0, part: "data", .. }), "{err}");
         let mut bytes = two_records();
         bytes[21 + 3] ^= 1; // second record's length
         let mut r = RecordReader::new(bytes.as_slice());
         assert!(r.next().unwrap().is_ok());
         let err = r.next().unwrap().unwrap_err();
-        assert!(
-            matches!(
-                err,
-                TfRecordError::Checksum {
-                    offset: 21,
-                    part: "length",
-                    ..
-                }
-            ),
-            "{err}"
-        );
+        assert!(matches!(err, TfRecordError::Checksum { offset: 21, part: "length", .. }), "{err}");
         assert!(r.next().is_none(), "reader stops after an error");
     }
 
@@ -311,10 +251,7 @@ mod tests {
                 continue; // a clean record boundary
             }
             let res: Result<Vec<_>, _> = RecordReader::new(&bytes[..cut]).collect();
-            assert!(
-                matches!(res, Err(TfRecordError::Truncated { .. })),
-                "cut {cut}: {res:?}"
-            );
+            assert!(matches!(res, Err(TfRecordError::Truncated { .. })), "cut {cut}: {res:?}");
         }
     }
 

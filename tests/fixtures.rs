@@ -24,10 +24,7 @@ fn committed_fixture_matches_the_generator() {
         std::fs::write(&path, &bytes).unwrap();
     }
     let committed = std::fs::read(&path).expect("tests/fixtures/intersections.tfrecord is committed");
-    assert!(
-        committed == bytes,
-        "fixture drifted from air2::fixture; regenerate with AIR2_REGENERATE_FIXTURES=1"
-    );
+    assert!(committed == bytes, "fixture drifted from air2::fixture; regenerate with AIR2_REGENERATE_FIXTURES=1");
 }
 
 #[test]
@@ -38,9 +35,7 @@ fn fixtures_read_back_as_valid_scenes_of_the_promised_size() {
     for s in &scenarios {
         let scene = Scene::from_womd(s, &Limits::default(), "scenario").unwrap();
         assert_eq!(scene.objects_of_interest.len(), 2);
-        scene
-            .resolve_pair(&scene.objects_of_interest, "objects_of_interest")
-            .unwrap();
+        scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest").unwrap();
         assert!(!scene.signals.is_empty());
     }
 }
@@ -49,16 +44,8 @@ fn fixtures_read_back_as_valid_scenes_of_the_promised_size() {
 fn womd_sized_fixture_is_womd_sized() {
     let big = Scene::from_womd(&scenario(&FixtureSpec::womd_sized(3)), &Limits::default(), "scenario").unwrap();
     let points: usize = big.map_features.iter().map(|f| f.points.len()).sum();
-    eprintln!(
-        "{} features, {points} points, {} agents",
-        big.map_features.len(),
-        big.agents.len()
-    );
-    assert!(
-        (250..=400).contains(&big.map_features.len()),
-        "{} features",
-        big.map_features.len()
-    );
+    eprintln!("{} features, {points} points, {} agents", big.map_features.len(), big.agents.len());
+    assert!((250..=400).contains(&big.map_features.len()), "{} features", big.map_features.len());
     assert!((15_000..=30_000).contains(&points), "{points} points");
     assert_eq!(big.agents.len(), 80);
 }

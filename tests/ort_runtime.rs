@@ -70,10 +70,7 @@ fn gemm_relu_model(w: &[f32], b: &[f32], alpha: f32) -> Vec<u8> {
     };
     ModelProto {
         ir_version: Some(8),
-        opset_import: vec![OperatorSetIdProto {
-            domain: Some(String::new()),
-            version: Some(17),
-        }],
+        opset_import: vec![OperatorSetIdProto { domain: Some(String::new()), version: Some(17) }],
         producer_name: Some("air2-test".into()),
         graph: Some(GraphProto {
             name: Some("gemm_relu".into()),
@@ -102,11 +99,7 @@ fn onnx_runtime_runs_a_model_we_wrote() {
 
     let mut session = session_from_memory(&model, &SessionOptions::default()).expect("ONNX Runtime loads our model");
     let meta = session.metadata().unwrap();
-    assert_eq!(
-        meta.custom("air2.contract").as_deref(),
-        Some("{\"v\":1}"),
-        "metadata travels in the model"
-    );
+    assert_eq!(meta.custom("air2.contract").as_deref(), Some("{\"v\":1}"), "metadata travels in the model");
     drop(meta);
 
     let input = Tensor::from_array(([2usize, 3], x.clone())).unwrap();
@@ -123,10 +116,7 @@ fn onnx_runtime_runs_a_model_we_wrote() {
             assert!((got - want).abs() < 1e-5, "y[{r},{c}] = {got}, want {want}");
         }
     }
-    assert!(
-        y.contains(&0.0) && y.iter().any(|&v| v > 0.0),
-        "the test data exercises both sides of the relu"
-    );
+    assert!(y.contains(&0.0) && y.iter().any(|&v| v > 0.0), "the test data exercises both sides of the relu");
 }
 
 #[test]

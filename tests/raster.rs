@@ -21,18 +21,14 @@ fn scene(s: &api::Scene) -> Scene {
 
 /// World point at `ahead` metres along `heading` and `left` metres to its left.
 fn offset(x: f64, y: f64, heading: f64, ahead: f64, left: f64) -> (f64, f64) {
-    (
-        x + ahead * heading.cos() - left * heading.sin(),
-        y + ahead * heading.sin() + left * heading.cos(),
-    )
+    (x + ahead * heading.cos() - left * heading.sin(), y + ahead * heading.sin() + left * heading.cos())
 }
 
 #[test]
 fn the_agent_is_green_at_column_112_row_112_facing_plus_column() {
     let h = 0.7f64;
     let mut s = api::Scene::default();
-    s.agents
-        .push(parked(1, api::AgentType::Vehicle, 1000.0, -2000.0, h as f32));
+    s.agents.push(parked(1, api::AgentType::Vehicle, 1000.0, -2000.0, h as f32));
     // A second car 20 m ahead and one 10 m to the left.
     let (ax, ay) = offset(1000.0, -2000.0, h, 20.0, 0.0);
     let (lx, ly) = offset(1000.0, -2000.0, h, 0.0, 10.0);
@@ -60,11 +56,7 @@ fn history_frames_fade_by_0_85_and_invalid_states_are_not_drawn() {
     s.agents.push(parked(1, api::AgentType::Vehicle, 0.0, 0.0, 0.0));
     let mut mover = parked(2, api::AgentType::Vehicle, 0.0, 0.0, 0.0);
     for (t, st) in mover.history.iter_mut().enumerate() {
-        *st = api::AgentState {
-            length: 1.0,
-            width: 1.0,
-            ..state(30.0 + 4.0 * t as f64, 0.0, 0.0)
-        };
+        *st = api::AgentState { length: 1.0, width: 1.0, ..state(30.0 + 4.0 * t as f64, 0.0, 0.0) };
     }
     mover.history[4].valid = false;
     s.agents.push(mover);
@@ -76,7 +68,7 @@ fn history_frames_fade_by_0_85_and_invalid_states_are_not_drawn() {
             assert_eq!(px, BLACK, "frame {t} is invalid and must not be drawn");
             continue;
         }
-        let want = 255.0 * 0.85f64.powi(10 - t as i32);
+        let want = 255.0 * 0.85f64.powi(10 - t);
         assert!(
             (f64::from(px[0]) - want).abs() <= 1.0 && px[0] == px[1] && px[2] == 0,
             "frame {t}: {px:?}, want {want:.1}"
@@ -99,10 +91,7 @@ fn the_agent_layer_replaces_the_road_per_channel() {
     assert!(lane_px[2] > 200 && lane_px[0] > 150, "lane colour {lane_px:?}");
     let under = img.rgb(112, 112);
     assert_eq!(under[1], 255);
-    assert!(
-        under[0] > 150 && under[2] > 200,
-        "road shows through the agent's zero channels: {under:?}"
-    );
+    assert!(under[0] > 150 && under[2] > 200, "road shows through the agent's zero channels: {under:?}");
 }
 
 #[test]
@@ -115,11 +104,7 @@ fn signals_recolour_the_lanes_they_control() {
         let y = 10.0 * f64::from(i);
         s.map_features.push(lane(id, &[(-40.0, y), (100.0, y)]));
     }
-    s.traffic_signals.push(api::TrafficSignal {
-        lane_id: 11,
-        state: api::SignalState::Stop as i32,
-        stop_point: None,
-    });
+    s.traffic_signals.push(api::TrafficSignal { lane_id: 11, state: api::SignalState::Stop as i32, stop_point: None });
     s.traffic_signals.push(api::TrafficSignal {
         lane_id: 12,
         state: api::SignalState::ArrowCaution as i32,
@@ -151,18 +136,10 @@ fn what_is_outside_the_view_changes_nothing() {
     far.map_features.push(lane(500, &[(5000.0, 5000.0), (5100.0, 5000.0)]));
     far.agents.push(parked(9, api::AgentType::Vehicle, -3000.0, 200.0, 0.0));
     let r = rasterizer();
-    assert_eq!(
-        r.render(&scene(&base), 0, None).unwrap(),
-        r.render(&scene(&far), 0, None).unwrap()
-    );
+    assert_eq!(r.render(&scene(&base), 0, None).unwrap(), r.render(&scene(&far), 0, None).unwrap());
     let mut crossing = base.clone();
-    crossing
-        .map_features
-        .push(lane(501, &[(-5000.0, 200.0), (5000.0, 200.0)]));
-    assert_ne!(
-        r.render(&scene(&base), 0, None).unwrap(),
-        r.render(&scene(&crossing), 0, None).unwrap()
-    );
+    crossing.map_features.push(lane(501, &[(-5000.0, 200.0), (5000.0, 200.0)]));
+    assert_ne!(r.render(&scene(&base), 0, None).unwrap(), r.render(&scene(&crossing), 0, None).unwrap());
 }
 
 #[test]
@@ -229,15 +206,9 @@ fn view_round_trips_and_config_round_trips_through_json() {
     assert!((x - 17.0).abs() < 1e-4 && (y - 3.0).abs() < 1e-4);
     let json = serde_json::to_string(&cfg).unwrap();
     assert_eq!(serde_json::from_str::<RasterConfig>(&json).unwrap(), cfg);
-    let bad = RasterConfig {
-        pixels_per_metre: 0.0,
-        ..RasterConfig::default()
-    };
+    let bad = RasterConfig { pixels_per_metre: 0.0, ..RasterConfig::default() };
     assert!(Rasterizer::new(bad).is_err());
-    assert!(
-        serde_json::from_str::<RasterConfig>(r#"{"widht": 3}"#).is_err(),
-        "unknown keys are refused"
-    );
+    assert!(serde_json::from_str::<RasterConfig>(r#"{"widht": 3}"#).is_err(), "unknown keys are refused");
 }
 
 #[test]
@@ -259,11 +230,7 @@ fn agrees_with_the_reference_rasters_of_real_1() {
         eprintln!("skipping: {} not found", dir.display());
         return;
     }
-    let rec = air2::tfrecord::RecordReader::open(dir.join("real-1.tfrecord"))
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap();
+    let rec = air2::tfrecord::RecordReader::open(dir.join("real-1.tfrecord")).unwrap().next().unwrap().unwrap();
     let s = Scene::from_womd_bytes(&rec, &Limits::default(), "scenario").unwrap();
     let agent = s.agent_index(1676).unwrap();
     let ours = rasterizer().render(&s, agent, None).unwrap();

@@ -48,12 +48,7 @@ fn non_finite_numbers_are_refused_with_their_field() {
 #[test]
 fn invalid_states_may_hold_anything() {
     let mut s = two_cars();
-    s.agents[0].history[2] = api::AgentState {
-        x: f64::NAN,
-        length: -1.0,
-        valid: false,
-        ..Default::default()
-    };
+    s.agents[0].history[2] = api::AgentState { x: f64::NAN, length: -1.0, valid: false, ..Default::default() };
     let scene = convert(&s).unwrap();
     assert!(!scene.agents[0].states[2].valid);
 }
@@ -108,11 +103,7 @@ fn structural_errors_name_the_field() {
     refused(&s, "scene.snapshot.map_features[0].points", "at least one");
     let mut s = two_cars();
     s.map_features[0].kind = api::MapFeatureKind::Crosswalk as i32;
-    refused(
-        &s,
-        "scene.snapshot.map_features[0].womd_type",
-        "lane_type given for a feature of kind",
-    );
+    refused(&s, "scene.snapshot.map_features[0].womd_type", "lane_type given for a feature of kind");
     let mut s = two_cars();
     s.map_features[0].kind = 0;
     refused(&s, "scene.snapshot.map_features[0].kind", "must be set");
@@ -130,18 +121,11 @@ fn structural_errors_name_the_field() {
 
 #[test]
 fn counts_beyond_the_limits_are_refused() {
-    let limits = Limits {
-        max_agents: 1,
-        max_map_points: 1,
-        ..Limits::default()
-    };
+    let limits = Limits { max_agents: 1, max_map_points: 1, ..Limits::default() };
     let err = Scene::from_snapshot(&two_cars(), &limits, "scene.snapshot").unwrap_err();
     assert!(matches!(err, SceneError::TooMany { count: 2, limit: 1, .. }), "{err}");
     assert_eq!(err.field(), "scene.snapshot.agents");
-    let limits = Limits {
-        max_map_points: 1,
-        ..Limits::default()
-    };
+    let limits = Limits { max_map_points: 1, ..Limits::default() };
     let err = Scene::from_snapshot(&two_cars(), &limits, "scene.snapshot").unwrap_err();
     assert!(err.field().starts_with("scene.snapshot.map_features"), "{err}");
 }
@@ -177,11 +161,7 @@ fn womd_errors_name_the_scenario_field() {
     let mut s = womd();
     s.tracks[2].states[10].center_x = Some(f64::NAN);
     let err = Scene::from_womd(&s, &limits, "scene.womd_scenario").unwrap_err();
-    assert_eq!(
-        err.field(),
-        "scene.womd_scenario.tracks[2].states[10].center_x",
-        "{err}"
-    );
+    assert_eq!(err.field(), "scene.womd_scenario.tracks[2].states[10].center_x", "{err}");
     let mut s = womd();
     s.sdc_track_index = Some(500);
     let err = Scene::from_womd(&s, &limits, "scene.womd_scenario").unwrap_err();
@@ -189,11 +169,7 @@ fn womd_errors_name_the_scenario_field() {
     let mut s = womd();
     s.tracks_to_predict[1].track_index = Some(-3);
     let err = Scene::from_womd(&s, &limits, "scene.womd_scenario").unwrap_err();
-    assert_eq!(
-        err.field(),
-        "scene.womd_scenario.tracks_to_predict[1].track_index",
-        "{err}"
-    );
+    assert_eq!(err.field(), "scene.womd_scenario.tracks_to_predict[1].track_index", "{err}");
     let mut s = womd();
     s.current_time_index = Some(91);
     let err = Scene::from_womd(&s, &limits, "scene.womd_scenario").unwrap_err();
@@ -213,12 +189,11 @@ fn truncated_or_garbage_womd_bytes_are_a_decode_error_at_every_cut() {
     // decode error; none may panic. Most cuts land inside a field.
     let mut decode_errors = 0;
     for cut in (0..bytes.len()).step_by(97) {
-        match Scene::from_womd_bytes(&bytes[..cut], &limits, "scene.womd_scenario") {
-            Err(SceneError::Decode { field, .. }) => {
-                assert_eq!(field, "scene.womd_scenario");
-                decode_errors += 1;
-            }
-            Err(_) | Ok(_) => {}
+        if let Err(SceneError::Decode { field, .. }) =
+            Scene::from_womd_bytes(&bytes[..cut], &limits, "scene.womd_scenario")
+        {
+            assert_eq!(field, "scene.womd_scenario");
+            decode_errors += 1;
         }
     }
     assert!(decode_errors > 0);

@@ -21,10 +21,7 @@ fn shared_womd() -> Option<PathBuf> {
     if dir.is_dir() {
         Some(dir)
     } else {
-        eprintln!(
-            "skipping: {} not found (it exists only on the project's machines)",
-            dir.display()
-        );
+        eprintln!("skipping: {} not found (it exists only on the project's machines)", dir.display());
         None
     }
 }
@@ -48,10 +45,7 @@ fn i(v: &Value) -> i64 {
 /// Exact comparison of a double (digests hold shortest round-trip decimals).
 #[track_caller]
 fn eq(got: f64, want: &Value, what: &str) {
-    assert!(
-        got == f(want) || (got.is_nan() && f(want).is_nan()),
-        "{what}: got {got:?}, digest {want}"
-    );
+    assert!(got == f(want) || (got.is_nan() && f(want).is_nan()), "{what}: got {got:?}, digest {want}");
 }
 
 fn sum(values: impl Iterator<Item = f64>) -> f64 {
@@ -76,20 +70,11 @@ fn check_scenario(s: &Scenario, bytes: usize, d: &Value, at: &str) {
     assert_eq!(i64::from(s.current_time_index()), i(&d["current_time_index"]), "{at}");
     assert_eq!(i64::from(s.sdc_track_index()), i(&d["sdc_track_index"]), "{at}");
     assert_eq!(s.timestamps_seconds.len() as i64, i(&d["num_timestamps"]), "{at}");
-    for (k, (t, w)) in s
-        .timestamps_seconds
-        .iter()
-        .zip(d["timestamps_seconds"].as_array().unwrap())
-        .enumerate()
-    {
+    for (k, (t, w)) in s.timestamps_seconds.iter().zip(d["timestamps_seconds"].as_array().unwrap()).enumerate() {
         eq(*t, w, &format!("{at} timestamps_seconds[{k}]"));
     }
     let ooi: Vec<i64> = d["objects_of_interest"].as_array().unwrap().iter().map(i).collect();
-    assert_eq!(
-        s.objects_of_interest.iter().map(|&v| i64::from(v)).collect::<Vec<_>>(),
-        ooi,
-        "{at}"
-    );
+    assert_eq!(s.objects_of_interest.iter().map(|&v| i64::from(v)).collect::<Vec<_>>(), ooi, "{at}");
     let ttp = d["tracks_to_predict"].as_array().unwrap();
     assert_eq!(s.tracks_to_predict.len(), ttp.len(), "{at}");
     for (r, w) in s.tracks_to_predict.iter().zip(ttp) {
@@ -102,29 +87,13 @@ fn check_scenario(s: &Scenario, bytes: usize, d: &Value, at: &str) {
         let at = format!("{at} tracks[{ti}]");
         assert_eq!(i64::from(t.id()), i(&w["id"]), "{at}");
         assert_eq!(i64::from(t.object_type.unwrap_or(0)), i(&w["object_type"]), "{at}");
-        assert_eq!(
-            t.object_type().as_str_name(),
-            w["object_type_name"].as_str().unwrap(),
-            "{at}"
-        );
+        assert_eq!(t.object_type().as_str_name(), w["object_type_name"].as_str().unwrap(), "{at}");
         assert_eq!(t.states.len() as i64, i(&w["num_states"]), "{at}");
         let valid: Vec<_> = t.states.iter().filter(|s| s.valid()).collect();
         assert_eq!(valid.len() as i64, i(&w["num_valid"]), "{at}");
-        eq(
-            sum(valid.iter().map(|s| s.center_x())),
-            &w["sum_center_x"],
-            &format!("{at} sum_center_x"),
-        );
-        eq(
-            sum(valid.iter().map(|s| s.center_y())),
-            &w["sum_center_y"],
-            &format!("{at} sum_center_y"),
-        );
-        eq(
-            sum(valid.iter().map(|s| f64::from(s.heading()))),
-            &w["sum_heading"],
-            &format!("{at} sum_heading"),
-        );
+        eq(sum(valid.iter().map(|s| s.center_x())), &w["sum_center_x"], &format!("{at} sum_center_x"));
+        eq(sum(valid.iter().map(|s| s.center_y())), &w["sum_center_y"], &format!("{at} sum_center_y"));
+        eq(sum(valid.iter().map(|s| f64::from(s.heading()))), &w["sum_heading"], &format!("{at} sum_heading"));
         let c = &t.states[s.current_time_index() as usize];
         let wc = &w["state_at_current_time_index"];
         eq(c.center_x(), &wc["center_x"], &format!("{at} center_x"));
@@ -144,12 +113,7 @@ fn check_scenario(s: &Scenario, bytes: usize, d: &Value, at: &str) {
     }
 
     assert_eq!(s.map_features.len() as i64, i(&d["num_map_features"]), "{at}");
-    for (fi, (m, w)) in s
-        .map_features
-        .iter()
-        .zip(d["map_features"].as_array().unwrap())
-        .enumerate()
-    {
+    for (fi, (m, w)) in s.map_features.iter().zip(d["map_features"].as_array().unwrap()).enumerate() {
         let at = format!("{at} map_features[{fi}]");
         assert_eq!(m.id(), i(&w["id"]), "{at}");
         let (kind, pts) = feature_points(m);
@@ -164,11 +128,7 @@ fn check_scenario(s: &Scenario, bytes: usize, d: &Value, at: &str) {
                 let ids = |k: &str| w[k].as_array().unwrap().iter().map(i).collect::<Vec<_>>();
                 assert_eq!(l.entry_lanes, ids("entry_lanes"), "{at}");
                 assert_eq!(l.exit_lanes, ids("exit_lanes"), "{at}");
-                eq(
-                    l.speed_limit_mph(),
-                    &w["speed_limit_mph"],
-                    &format!("{at} speed_limit_mph"),
-                );
+                eq(l.speed_limit_mph(), &w["speed_limit_mph"], &format!("{at} speed_limit_mph"));
                 assert_eq!(l.interpolating(), w["interpolating"].as_bool().unwrap(), "{at}");
                 assert_eq!(l.left_neighbors.len() as i64, i(&w["num_left_neighbors"]), "{at}");
                 assert_eq!(l.right_neighbors.len() as i64, i(&w["num_right_neighbors"]), "{at}");
@@ -188,36 +148,15 @@ fn check_scenario(s: &Scenario, bytes: usize, d: &Value, at: &str) {
                 eq(p.x(), &w["position"]["x"], &format!("{at} x"));
                 eq(p.y(), &w["position"]["y"], &format!("{at} y"));
                 eq(p.z(), &w["position"]["z"], &format!("{at} z"));
-                assert_eq!(
-                    st.lane,
-                    w["lanes"].as_array().unwrap().iter().map(i).collect::<Vec<_>>(),
-                    "{at}"
-                );
+                assert_eq!(st.lane, w["lanes"].as_array().unwrap().iter().map(i).collect::<Vec<_>>(), "{at}");
             }
             _ => {}
         }
     }
 
-    assert_eq!(
-        s.dynamic_map_states.len() as i64,
-        i(&d["num_dynamic_map_states"]),
-        "{at}"
-    );
-    let counts: Vec<i64> = s
-        .dynamic_map_states
-        .iter()
-        .map(|m| m.lane_states.len() as i64)
-        .collect();
-    assert_eq!(
-        counts,
-        d["lane_state_counts"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(i)
-            .collect::<Vec<_>>(),
-        "{at}"
-    );
+    assert_eq!(s.dynamic_map_states.len() as i64, i(&d["num_dynamic_map_states"]), "{at}");
+    let counts: Vec<i64> = s.dynamic_map_states.iter().map(|m| m.lane_states.len() as i64).collect();
+    assert_eq!(counts, d["lane_state_counts"].as_array().unwrap().iter().map(i).collect::<Vec<_>>(), "{at}");
     let at10 = d["lane_states_at_step_10"].as_array().unwrap();
     let got10 = &s.dynamic_map_states[10].lane_states;
     assert_eq!(got10.len(), at10.len(), "{at}");
@@ -288,7 +227,7 @@ fn every_shared_tfrecord_matches_its_official_digest() {
             checked += 1;
         }
     }
-    assert!(checked >= 8 + 64 + 1, "checked {checked} scenarios");
+    assert_eq!(checked, 8 + 64 + 1, "scenarios checked");
 }
 
 /// Compares a JSON tree from our decoder with the official MessageToDict.
@@ -314,11 +253,7 @@ fn compare(got: &Value, want: &Value, path: &str, diffs: &mut Vec<String>) {
         (Value::Number(a), Value::Number(b)) => {
             let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
             let key = path.rsplit('.').next().unwrap_or("");
-            let same = if FLOAT32.contains(&key) {
-                a as f32 == b as f32
-            } else {
-                a == b
-            };
+            let same = if FLOAT32.contains(&key) { a as f32 == b as f32 } else { a == b };
             if !same {
                 diffs.push(format!("{path}: ours {a}, official {b}"));
             }
@@ -340,24 +275,13 @@ fn first_interactive_scenario_matches_message_to_dict_field_by_field() {
     let pool = prost_reflect::DescriptorPool::decode(air2::proto::FILE_DESCRIPTOR_SET).unwrap();
     let desc = pool.get_message_by_name("waymo.open_dataset.Scenario").unwrap();
     let dynamic = prost_reflect::DynamicMessage::decode(desc, typed.encode_to_vec().as_slice()).unwrap();
-    let opts = prost_reflect::SerializeOptions::new()
-        .use_proto_field_name(true)
-        .skip_default_fields(true);
+    let opts = prost_reflect::SerializeOptions::new().use_proto_field_name(true).skip_default_fields(true);
     let mut ser = serde_json::Serializer::new(Vec::new());
     dynamic.serialize_with_options(&mut ser, &opts).unwrap();
     let got: Value = serde_json::from_slice(&ser.into_inner()).unwrap();
     let mut diffs = Vec::new();
     compare(&got, &want, "scenario", &mut diffs);
-    assert!(
-        diffs.is_empty(),
-        "{} differences, first: {:#?}",
-        diffs.len(),
-        &diffs[..diffs.len().min(10)]
-    );
+    assert!(diffs.is_empty(), "{} differences, first: {:#?}", diffs.len(), &diffs[..diffs.len().min(10)]);
     // The re-encoded bytes are the original record: nothing lost, same encoding.
-    assert_eq!(
-        typed.encode_to_vec(),
-        *bytes,
-        "re-encoding reproduces the record byte for byte"
-    );
+    assert_eq!(typed.encode_to_vec(), *bytes, "re-encoding reproduces the record byte for byte");
 }

@@ -78,16 +78,8 @@ pub struct State {
 }
 
 impl State {
-    pub const INVALID: State = State {
-        x: 0.0,
-        y: 0.0,
-        heading: 0.0,
-        velocity_x: 0.0,
-        velocity_y: 0.0,
-        length: 0.0,
-        width: 0.0,
-        valid: false,
-    };
+    pub const INVALID: State =
+        State { x: 0.0, y: 0.0, heading: 0.0, velocity_x: 0.0, velocity_y: 0.0, length: 0.0, width: 0.0, valid: false };
 
     pub fn speed(&self) -> f32 {
         self.velocity_x.hypot(self.velocity_y)
@@ -98,10 +90,7 @@ impl State {
         (1..=FUTURE_STEPS)
             .map(|i| {
                 let t = i as f64 * STEP_SECONDS;
-                [
-                    self.x + f64::from(self.velocity_x) * t,
-                    self.y + f64::from(self.velocity_y) * t,
-                ]
+                [self.x + f64::from(self.velocity_x) * t, self.y + f64::from(self.velocity_y) * t]
             })
             .collect()
     }
@@ -150,9 +139,7 @@ pub enum RoadEdgeType {
 
 impl LaneType {
     pub fn from_code(code: i32) -> Option<Self> {
-        [Self::Undefined, Self::Freeway, Self::SurfaceStreet, Self::BikeLane]
-            .get(usize::try_from(code).ok()?)
-            .copied()
+        [Self::Undefined, Self::Freeway, Self::SurfaceStreet, Self::BikeLane].get(usize::try_from(code).ok()?).copied()
     }
 }
 
@@ -176,9 +163,7 @@ impl RoadLineType {
 
 impl RoadEdgeType {
     pub fn from_code(code: i32) -> Option<Self> {
-        [Self::Unknown, Self::Boundary, Self::Median]
-            .get(usize::try_from(code).ok()?)
-            .copied()
+        [Self::Unknown, Self::Boundary, Self::Median].get(usize::try_from(code).ok()?).copied()
     }
 }
 
@@ -212,12 +197,8 @@ pub struct Bounds {
 
 impl Bounds {
     pub fn of(points: &[[f64; 2]]) -> Bounds {
-        let mut b = Bounds {
-            min_x: f64::INFINITY,
-            min_y: f64::INFINITY,
-            max_x: f64::NEG_INFINITY,
-            max_y: f64::NEG_INFINITY,
-        };
+        let mut b =
+            Bounds { min_x: f64::INFINITY, min_y: f64::INFINITY, max_x: f64::NEG_INFINITY, max_y: f64::NEG_INFINITY };
         for &[x, y] in points {
             b.min_x = b.min_x.min(x);
             b.min_y = b.min_y.min(y);
@@ -244,12 +225,7 @@ pub struct MapFeature {
 impl MapFeature {
     pub fn new(id: i64, kind: FeatureKind, points: Vec<[f64; 2]>) -> Self {
         let bounds = Bounds::of(&points);
-        Self {
-            id,
-            kind,
-            points,
-            bounds,
-        }
+        Self { id, kind, points, bounds }
     }
 }
 
@@ -316,11 +292,7 @@ impl Scene {
 
     /// The agent's state at the current time.
     pub fn current_state(&self, agent: usize) -> State {
-        self.agents[agent]
-            .states
-            .get(self.current_index)
-            .copied()
-            .unwrap_or(State::INVALID)
+        self.agents[agent].states.get(self.current_index).copied().unwrap_or(State::INVALID)
     }
 
     /// The 11 history states (oldest first, last = now); steps before the
@@ -351,10 +323,7 @@ impl Scene {
         for (i, &id) in ids.iter().enumerate() {
             let at = || format!("{field}[{i}]");
             if let Some(j) = ids[..i].iter().position(|&o| o == id) {
-                return Err(SceneError::invalid(
-                    at(),
-                    format!("agent {id} is already named by {field}[{j}]"),
-                ));
+                return Err(SceneError::invalid(at(), format!("agent {id} is already named by {field}[{j}]")));
             }
             let idx = self
                 .agent_index(id)
@@ -367,10 +336,7 @@ impl Scene {
                 ));
             }
             if !self.current_state(idx).valid {
-                return Err(SceneError::invalid(
-                    at(),
-                    format!("agent {id} has no valid state at the current time"),
-                ));
+                return Err(SceneError::invalid(at(), format!("agent {id} has no valid state at the current time")));
             }
             out.push(idx);
         }
@@ -380,10 +346,7 @@ impl Scene {
     /// Resolves the interacting pair: exactly two distinct predictable agents.
     pub fn resolve_pair(&self, ids: &[i64], field: &str) -> Result<[usize; 2], SceneError> {
         if ids.len() != 2 {
-            return Err(SceneError::invalid(
-                field,
-                format!("must name exactly 2 agents, got {}", ids.len()),
-            ));
+            return Err(SceneError::invalid(field, format!("must name exactly 2 agents, got {}", ids.len())));
         }
         let v = self.resolve_targets(ids, field)?;
         Ok([v[0], v[1]])
@@ -408,10 +371,7 @@ mod tests {
     fn wrap_angle_lands_in_range() {
         for a in [-100.0f32, -7.0, -3.2, 0.0, 3.0, 3.2, 6.3, 1000.0] {
             let w = wrap_angle(a);
-            assert!(
-                w > -std::f32::consts::PI - 1e-6 && w <= std::f32::consts::PI,
-                "{a} -> {w}"
-            );
+            assert!(w > -std::f32::consts::PI - 1e-6 && w <= std::f32::consts::PI, "{a} -> {w}");
             assert!(
                 ((a - w) / std::f32::consts::TAU).fract().abs() < 1e-3
                     || ((a - w) / std::f32::consts::TAU).fract().abs() > 0.999,

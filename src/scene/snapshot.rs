@@ -26,25 +26,14 @@ impl Scene {
     /// `scene.snapshot`).
     pub fn from_snapshot(s: &api::Scene, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
         check_count(|| format!("{field}.agents"), s.agents.len(), limits.max_agents)?;
-        check_count(
-            || format!("{field}.map_features"),
-            s.map_features.len(),
-            limits.max_map_features,
-        )?;
-        check_count(
-            || format!("{field}.traffic_signals"),
-            s.traffic_signals.len(),
-            limits.max_signals,
-        )?;
+        check_count(|| format!("{field}.map_features"), s.map_features.len(), limits.max_map_features)?;
+        check_count(|| format!("{field}.traffic_signals"), s.traffic_signals.len(), limits.max_signals)?;
 
         let mut agents = Vec::with_capacity(s.agents.len());
         for (ai, a) in s.agents.iter().enumerate() {
             let at = |what: &str| format!("{field}.agents[{ai}].{what}");
             let agent_type = AgentType::from_code(a.r#type).ok_or_else(|| {
-                SceneError::invalid(
-                    at("type"),
-                    format!("must be set to a known agent type (got {})", a.r#type),
-                )
+                SceneError::invalid(at("type"), format!("must be set to a known agent type (got {})", a.r#type))
             })?;
             if a.history.len() != HISTORY_STEPS {
                 return Err(SceneError::invalid(
@@ -68,21 +57,9 @@ impl Scene {
                     valid: h.valid,
                 };
                 check_state(&st, limits, &NAMES, &|| at(&format!("history[{si}]")))?;
-                states.push(if st.valid {
-                    State {
-                        heading: wrap_angle(st.heading),
-                        ..st
-                    }
-                } else {
-                    State::INVALID
-                });
+                states.push(if st.valid { State { heading: wrap_angle(st.heading), ..st } } else { State::INVALID });
             }
-            agents.push(Agent {
-                id: a.id,
-                agent_type,
-                is_sdc: a.is_sdc,
-                states,
-            });
+            agents.push(Agent { id: a.id, agent_type, is_sdc: a.is_sdc, states });
         }
         check_agents(&agents, &format!("{field}.agents"))?;
 
@@ -92,11 +69,7 @@ impl Scene {
             let at = |what: &str| format!("{field}.map_features[{fi}].{what}");
             let kind = feature_kind(f).map_err(|(what, reason)| SceneError::invalid(at(what), reason))?;
             total_points += f.points.len();
-            check_count(
-                || format!("{field}.map_features (points in all)"),
-                total_points,
-                limits.max_map_points,
-            )?;
+            check_count(|| format!("{field}.map_features (points in all)"), total_points, limits.max_map_points)?;
             if f.points.is_empty() {
                 return Err(SceneError::invalid(at("points"), "must hold at least one point"));
             }
@@ -124,10 +97,7 @@ impl Scene {
                     format!("unknown signal state {}", t.state),
                 )
             })?;
-            signals.push(Signal {
-                lane_id: t.lane_id,
-                state,
-            });
+            signals.push(Signal { lane_id: t.lane_id, state });
         }
 
         Ok(Scene {
@@ -145,12 +115,7 @@ impl Scene {
 fn feature_kind(f: &api::MapFeature) -> Result<FeatureKind, (&'static str, String)> {
     use api::MapFeatureKind as K;
     let kind = K::try_from(f.kind).map_err(|_| ("kind", format!("unknown map feature kind {}", f.kind)))?;
-    let mismatch = |t: &str| {
-        Err((
-            "womd_type",
-            format!("{t} given for a feature of kind {}", kind.as_str_name()),
-        ))
-    };
+    let mismatch = |t: &str| Err(("womd_type", format!("{t} given for a feature of kind {}", kind.as_str_name())));
     let bad = |t: &str, v: i32| ("womd_type", format!("unknown {t} {v}"));
     Ok(match (kind, f.womd_type) {
         (K::Unspecified, _) => return Err(("kind", "must be set".into())),

@@ -55,10 +55,7 @@ pub enum SceneError {
 
 impl SceneError {
     pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self::Invalid {
-            field: field.into(),
-            reason: reason.into(),
-        }
+        Self::Invalid { field: field.into(), reason: reason.into() }
     }
 
     /// The request field the error is about.
@@ -70,15 +67,7 @@ impl SceneError {
 }
 
 pub(crate) fn check_count(field: impl FnOnce() -> String, count: usize, limit: usize) -> Result<(), SceneError> {
-    if count > limit {
-        Err(SceneError::TooMany {
-            field: field(),
-            count,
-            limit,
-        })
-    } else {
-        Ok(())
-    }
+    if count > limit { Err(SceneError::TooMany { field: field(), count, limit }) } else { Ok(()) }
 }
 
 /// Names of a state's fields in the wire format being converted.
@@ -107,11 +96,7 @@ pub(crate) fn check_state(
     for (name, v) in [(names.x, s.x), (names.y, s.y)] {
         check_coordinate(v, limits).map_err(|r| err(name, r))?;
     }
-    let finite = [
-        (names.heading, s.heading),
-        (names.velocity_x, s.velocity_x),
-        (names.velocity_y, s.velocity_y),
-    ];
+    let finite = [(names.heading, s.heading), (names.velocity_x, s.velocity_x), (names.velocity_y, s.velocity_y)];
     for (name, v) in finite {
         if !v.is_finite() {
             return Err(err(name, format!("not finite ({v})")));
@@ -125,10 +110,7 @@ pub(crate) fn check_state(
     }
     for (name, v) in [(names.length, s.length), (names.width, s.width)] {
         if !(v.is_finite() && v > 0.0 && v <= limits.max_box_size) {
-            return Err(err(
-                name,
-                format!("box size {v} m is not in (0, {}]", limits.max_box_size),
-            ));
+            return Err(err(name, format!("box size {v} m is not in (0, {}]", limits.max_box_size)));
         }
     }
     Ok(())

@@ -28,32 +28,23 @@ const NAMES: StateFieldNames = StateFieldNames {
 impl Scene {
     /// Decodes and converts one serialized `Scenario` (a TFRecord payload).
     pub fn from_womd_bytes(bytes: &[u8], limits: &Limits, field: &str) -> Result<Scene, SceneError> {
-        let scenario = waymo::Scenario::decode(bytes).map_err(|e| SceneError::Decode {
-            field: field.into(),
-            reason: e.to_string(),
-        })?;
+        let scenario = waymo::Scenario::decode(bytes)
+            .map_err(|e| SceneError::Decode { field: field.into(), reason: e.to_string() })?;
         Scene::from_womd(&scenario, limits, field)
     }
 
     /// Converts a decoded `Scenario`; `field` prefixes error paths.
     pub fn from_womd(s: &waymo::Scenario, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
         check_count(|| format!("{field}.tracks"), s.tracks.len(), limits.max_agents)?;
-        check_count(
-            || format!("{field}.map_features"),
-            s.map_features.len(),
-            limits.max_map_features,
-        )?;
+        check_count(|| format!("{field}.map_features"), s.map_features.len(), limits.max_map_features)?;
         let steps = s.tracks.iter().map(|t| t.states.len()).max().unwrap_or(0);
         let current = s.current_time_index.unwrap_or(0);
-        let current_index = usize::try_from(current)
-            .ok()
-            .filter(|&c| c < steps.max(1))
-            .ok_or_else(|| {
-                SceneError::invalid(
-                    format!("{field}.current_time_index"),
-                    format!("{current} is not an index of the tracks' states (0..{steps})"),
-                )
-            })?;
+        let current_index = usize::try_from(current).ok().filter(|&c| c < steps.max(1)).ok_or_else(|| {
+            SceneError::invalid(
+                format!("{field}.current_time_index"),
+                format!("{current} is not an index of the tracks' states (0..{steps})"),
+            )
+        })?;
 
         let sdc = match s.sdc_track_index {
             Some(i) if usize::try_from(i).ok().is_none_or(|i| i >= s.tracks.len()) => {
@@ -67,11 +58,7 @@ impl Scene {
 
         let mut agents = Vec::with_capacity(s.tracks.len());
         for (ti, t) in s.tracks.iter().enumerate() {
-            check_count(
-                || format!("{field}.tracks[{ti}].states"),
-                t.states.len(),
-                limits.max_steps,
-            )?;
+            check_count(|| format!("{field}.tracks[{ti}].states"), t.states.len(), limits.max_steps)?;
             let agent_type = t.object_type.and_then(AgentType::from_code).unwrap_or(AgentType::Other);
             let mut states = Vec::with_capacity(t.states.len());
             for (si, o) in t.states.iter().enumerate() {
@@ -86,17 +73,9 @@ impl Scene {
                     valid: o.valid.unwrap_or(false),
                 };
                 check_state(&st, limits, &NAMES, &|| format!("{field}.tracks[{ti}].states[{si}]"))?;
-                states.push(State {
-                    heading: wrap_angle(st.heading),
-                    ..st
-                });
+                states.push(State { heading: wrap_angle(st.heading), ..st });
             }
-            agents.push(Agent {
-                id: i64::from(t.id.unwrap_or(0)),
-                agent_type,
-                is_sdc: sdc == Some(ti),
-                states,
-            });
+            agents.push(Agent { id: i64::from(t.id.unwrap_or(0)), agent_type, is_sdc: sdc == Some(ti), states });
         }
         check_agents(&agents, &format!("{field}.tracks"))?;
 
@@ -140,11 +119,7 @@ impl Scene {
                 None => continue,
             };
             total_points += points.len();
-            check_count(
-                || format!("{field}.map_features (points in all)"),
-                total_points,
-                limits.max_map_points,
-            )?;
+            check_count(|| format!("{field}.map_features (points in all)"), total_points, limits.max_map_points)?;
             let mut pts = Vec::with_capacity(points.len());
             for (pi, p) in points.iter().enumerate() {
                 let (x, y) = (p.x.unwrap_or(0.0), p.y.unwrap_or(0.0));
@@ -167,14 +142,8 @@ impl Scene {
                 limits.max_signals,
             )?;
             for ls in &dms.lane_states {
-                let state = ls
-                    .state
-                    .and_then(SignalState::from_code)
-                    .unwrap_or(SignalState::Unknown);
-                signals.push(Signal {
-                    lane_id: ls.lane.unwrap_or(0),
-                    state,
-                });
+                let state = ls.state.and_then(SignalState::from_code).unwrap_or(SignalState::Unknown);
+                signals.push(Signal { lane_id: ls.lane.unwrap_or(0), state });
             }
         }
 
