@@ -200,3 +200,27 @@ fn truncated_or_garbage_womd_bytes_are_a_decode_error_at_every_cut() {
     let err = Scene::from_womd_bytes(&[0xff; 64], &limits, "scene.womd_scenario").unwrap_err();
     assert!(matches!(err, SceneError::Decode { .. }), "{err}");
 }
+
+#[test]
+fn either_scene_form_converts_and_a_missing_scene_is_named() {
+    use api::scene_input::Scene as Form;
+    let limits = Limits::default();
+    let snap = api::SceneInput { scene: Some(Form::Snapshot(two_cars())) };
+    assert_eq!(Scene::from_input(Some(&snap), &limits, "scene").unwrap().agents.len(), 2);
+    let womd = api::SceneInput { scene: Some(Form::WomdScenario(womd().encode_to_vec())) };
+    let scene = Scene::from_input(Some(&womd), &limits, "scene").unwrap();
+    assert_eq!(scene.objects_of_interest.len(), 2);
+    let mut bad = two_cars();
+    bad.agents[0].history[10].x = f64::NAN;
+    let err =
+        Scene::from_input(Some(&api::SceneInput { scene: Some(Form::Snapshot(bad)) }), &limits, "scene").unwrap_err();
+    assert_eq!(err.field(), "scene.snapshot.agents[0].history[10].x");
+    let err =
+        Scene::from_input(Some(&api::SceneInput { scene: Some(Form::WomdScenario(vec![0xff; 9])) }), &limits, "scene")
+            .unwrap_err();
+    assert_eq!(err.field(), "scene.womd_scenario");
+    for empty in [None, Some(&api::SceneInput { scene: None })] {
+        let err = Scene::from_input(empty, &limits, "scene").unwrap_err();
+        assert_eq!(err.field(), "scene");
+    }
+}

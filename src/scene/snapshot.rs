@@ -22,6 +22,19 @@ const NAMES: StateFieldNames = StateFieldNames {
 };
 
 impl Scene {
+    /// Converts a request's scene, either form. `field` names the
+    /// `SceneInput` in the request (e.g. `scene`); errors name
+    /// `scene.snapshot...` or `scene.womd_scenario...` below it.
+    pub fn from_input(input: Option<&api::SceneInput>, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
+        match input.and_then(|i| i.scene.as_ref()) {
+            Some(api::scene_input::Scene::Snapshot(s)) => Scene::from_snapshot(s, limits, &format!("{field}.snapshot")),
+            Some(api::scene_input::Scene::WomdScenario(bytes)) => {
+                Scene::from_womd_bytes(bytes, limits, &format!("{field}.womd_scenario"))
+            }
+            None => Err(SceneError::invalid(field, "must be set: a snapshot or a serialized WOMD scenario")),
+        }
+    }
+
     /// Converts a snapshot; `field` prefixes error paths (e.g.
     /// `scene.snapshot`).
     pub fn from_snapshot(s: &api::Scene, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
