@@ -3,7 +3,11 @@
 //! server sees. Training and export land with the trainer issue; today it
 //! can inspect scenario files.
 
+mod simulate;
+
+use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -26,12 +30,37 @@ enum Command {
         #[arg(long)]
         scenarios: PathBuf,
     },
+    /// Generate interactive scenarios in the WOMD TFRecord format.
+    Simulate(SimulateArgs),
+}
+
+#[derive(clap::Args)]
+struct SimulateArgs {
+    /// How many scenarios.
+    #[arg(long)]
+    scenarios: u64,
+    /// Scenario i of a run depends only on (seed, i).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output TFRecord file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write one JSON line per scenario (template, pair, outcome) here.
+    #[arg(long)]
+    summary: Option<PathBuf>,
+    /// Print outcome frequencies per template and the joint-vs-product gap.
+    #[arg(long)]
+    stats: bool,
+    /// Write a top-down PNG of the first scenario of each template here.
+    #[arg(long)]
+    png: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt().with_writer(std::io::stderr).init();
     match Cli::parse().command {
         Command::Inspect { scenarios } => inspect(&scenarios),
+        Command::Simulate(args) => simulate(&args),
     }
 }
 
@@ -55,4 +84,96 @@ fn inspect(path: &PathBuf) -> anyhow::Result<()> {
         println!("{line}");
     }
     Ok(())
+}
+
+fn simulate(args: &SimulateArgs) -> anyhow::Result<()> {
+    let mut writer =
+        air2::tfrecord::RecordWriter::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut summary_file = match &args.summary {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
+    let bar = indicatif::ProgressBar::new(args.scenarios).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios  {per_sec}  ETA {eta}").unwrap(),
+    );
+    let started = Instant::now();
+    let mut summaries = Vec::with_capacity(args.scenarios as usize);
+    for i in 0..args.scenarios {
+        let (scenario, summary) = simulate::generate(args.seed, i);
+        writer.write_scenario(&scenario)?;
+        if let Some(dir) = &args.png
+            && !summaries.iter().any(|s: &simulate::Summary| s.template == summary.template)
+        {
+            std::fs::create_dir_all(dir)?;
+            let scene = Scene::from_womd(&scenario, &Limits::default(), "scenario")?;
+            let pair = [scene.agent_index(i64::from(summary.a_id)), scene.agent_index(i64::from(summary.b_id))];
+            if let [Some(a), Some(b)] = pair {
+                let name = serde_json::to_value(summary.template)?.as_str().unwrap_or("template").to_string();
+                simulate::picture::draw(&scene, [a, b]).save_png(dir.join(format!("{name}.png")))?;
+            }
+        }
+        if let Some(f) = summary_file.as_mut() {
+            use std::io::Write;
+            writeln!(f, "{}", serde_json::to_string(&summary)?)?;
+        }
+        summaries.push(summary);
+        bar.inc(1);
+    }
+    writer.into_inner()?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    tracing::info!(
+        scenarios = args.scenarios,
+        seconds = secs,
+        per_second = args.scenarios as f64 / secs,
+        out = %args.out.display(),
+        "simulated"
+    );
+    if args.stats {
+        println!("{}", serde_json::to_string_pretty(&stats(&summaries))?);
+    }
+    Ok(())
+}
+
+/// Outcome frequencies per template: how often each agent waited, and the
+/// joint outcomes next to what independent marginals would give.
+fn stats(summaries: &[simulate::Summary]) -> serde_json::Value {
+    let mut by: BTreeMap<String, Vec<&simulate::Summary>> = BTreeMap::new();
+    for s in summaries {
+        by.entry(serde_json::to_value(s.template).unwrap().as_str().unwrap().to_string()).or_default().push(s);
+        by.entry("all".into()).or_default().push(s);
+    }
+    let mut out = serde_json::Map::new();
+    for (name, v) in by {
+        let n = v.len() as f64;
+        let frac = |f: &dyn Fn(&simulate::Summary) -> bool| v.iter().filter(|s| f(s)).count() as f64 / n;
+        let (a_go, b_go) = (frac(&|s| !s.a_waited), frac(&|s| !s.b_waited));
+        let both_go = frac(&|s| !s.a_waited && !s.b_waited);
+        let both_wait = frac(&|s| s.a_waited && s.b_waited);
+        out.insert(
+            name,
+            serde_json::json!({
+                "scenarios": v.len(),
+                "p_a_goes": a_go,
+                "p_b_goes": b_go,
+                "p_both_go": both_go,
+                "p_both_go_if_independent": a_go * b_go,
+                "p_both_wait": both_wait,
+                "p_both_wait_if_independent": (1.0 - a_go) * (1.0 - b_go),
+                "p_a_first": frac(&|s| s.first == Some("A")),
+                "p_b_first": frac(&|s| s.first == Some("B")),
+                "p_hesitated": frac(&|s| s.hesitated),
+                "p_sdc_in_pair": frac(&|s| s.sdc_in_pair),
+                "pair_classes": {
+                    "VV": frac(&|s| s.pair_class == "VV"),
+                    "PED": frac(&|s| s.pair_class == "PED"),
+                    "CYC": frac(&|s| s.pair_class == "CYC"),
+                },
+                "mean_attempts": v.iter().map(|s| s.attempts as f64).sum::<f64>() / n,
+            }),
+        );
+    }
+    serde_json::Value::Object(out)
 }

@@ -1,0 +1,740 @@
+//! `air2-train simulate`: interactive traffic scenarios written as WOMD
+//! `Scenario` records, so everything downstream runs unchanged on them.
+//!
+//! One scenario = one map template (see [`templates`]) with randomised
+//! geometry, an interacting pair resolving a conflict by noisy gap acceptance
+//! (see [`traffic`]), background traffic, signals, noise and the occasional
+//! invalid step, in a random world frame. Scenario `i` of a run with seed `S`
+//! depends only on (S, i), so files are reproducible and can be generated in
+//! parallel. A scenario whose ground truth has two boxes overlapping at any
+//! step is thrown away and drawn again.
+
+pub mod geometry;
+pub mod map;
+pub mod picture;
+pub mod templates;
+pub mod traffic;
+
+use std::f64::consts::PI;
+
+use air2::proto::waymo::{
+    self, DynamicMapState, MapPoint, ObjectState, RequiredPrediction, Scenario, Track, TrafficSignalLaneState,
+};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use geometry::{P2, boxes_overlap};
+use templates::{Layout, Maneuver, MapKind, Route};
+use traffic::{Agent, Conflict, GapAcceptance, Kind, STEPS, StopLine, World, conflict_zone, reach};
+
+const CURRENT: usize = 10;
+
+/// The situation the pair is in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Template {
+    UnprotectedLeft,
+    StopSign,
+    Merge,
+    LaneChange,
+    Following,
+    RightTurnPedestrian,
+    PedestrianCrossing,
+    RightTurnCyclist,
+    CyclistStopSign,
+}
+
+impl Template {
+    fn map(self) -> MapKind {
+        match self {
+            Self::UnprotectedLeft | Self::RightTurnPedestrian | Self::RightTurnCyclist => MapKind::Signal4,
+            Self::StopSign | Self::CyclistStopSign => MapKind::StopT,
+            Self::Merge => MapKind::Merge,
+            Self::LaneChange | Self::Following => MapKind::Multilane,
+            Self::PedestrianCrossing => MapKind::Midblock,
+        }
+    }
+}
+
+/// What was generated, for `--stats` and for people.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Summary {
+    pub index: u64,
+    pub scenario_id: String,
+    pub template: Template,
+    pub map: MapKind,
+    /// VV, PED or CYC.
+    pub pair_class: &'static str,
+    /// Agent A (the one that has to find a gap, or the follower) and B.
+    pub a_id: i32,
+    pub b_id: i32,
+    pub a_waited: bool,
+    pub b_waited: bool,
+    /// Which of A/B went first through the conflict, if it was decided.
+    pub first: Option<&'static str>,
+    pub gap_s: f64,
+    pub hesitated: bool,
+    pub sdc_in_pair: bool,
+    pub tracks: usize,
+    pub attempts: usize,
+}
+
+fn mix(seed: u64, index: u64, attempt: u64) -> u64 {
+    let mut z = seed ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ attempt.wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Scenario `index` of the run with `seed`.
+pub fn generate(seed: u64, index: u64) -> (Scenario, Summary) {
+    // The template is drawn once per index, so retries keep the mix of
+    // templates (and pair types) what `pick_template` says.
+    let template = pick_template(&mut ChaCha8Rng::seed_from_u64(mix(seed, index, u64::MAX)));
+    for attempt in 0..200 {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, index, attempt));
+        if let Some((scenario, mut summary)) = attempt_one(&mut rng, template, index) {
+            summary.attempts = attempt as usize + 1;
+            return (scenario, summary);
+        }
+    }
+    panic!("no valid scenario in 200 attempts for seed {seed} index {index}");
+}
+
+fn pick_template(rng: &mut ChaCha8Rng) -> Template {
+    let r: f64 = rng.random();
+    let pick = |opts: &[Template], rng: &mut ChaCha8Rng| opts[rng.random_range(0..opts.len())];
+    if r < 0.6 {
+        pick(
+            &[
+                Template::UnprotectedLeft,
+                Template::StopSign,
+                Template::Merge,
+                Template::LaneChange,
+                Template::Following,
+            ],
+            rng,
+        )
+    } else if r < 0.8 {
+        pick(&[Template::RightTurnPedestrian, Template::PedestrianCrossing], rng)
+    } else {
+        pick(&[Template::RightTurnCyclist, Template::CyclistStopSign], rng)
+    }
+}
+
+fn vehicle_size(rng: &mut ChaCha8Rng) -> (f64, f64) {
+    if rng.random_bool(0.08) {
+        (rng.random_range(7.0..11.0), rng.random_range(2.4..2.6))
+    } else {
+        (rng.random_range(4.2..5.3), rng.random_range(1.8..2.1))
+    }
+}
+
+fn speed_limit(layout: &Layout, r: &Route) -> f64 {
+    layout.map.get(r.pieces[0].0).speed_limit_mph * 0.44704
+}
+
+fn agent_on(layout: &Layout, r: &Route, kind: Kind, size: (f64, f64), s: f64, v: f64, v_des: f64) -> Agent {
+    let mut a = Agent::new(kind, size.0, size.1, r.path.clone(), s, v, v_des);
+    a.pieces = r.pieces.clone();
+    if let Some(stop) = r.stop_at {
+        if r.stop_sign {
+            a.stop_line = Some(StopLine::StopSign { s: stop, held: 0, released: false });
+        } else if let Some(lane) = r.signal_lane {
+            a.stop_line = Some(StopLine::Signal { s: stop, lane });
+        }
+    }
+    let _ = layout;
+    a
+}
+
+/// Places an agent so its front reaches route distance `target` about `eta`
+/// seconds after the current step.
+fn place(a: &mut Agent, target: f64, eta: f64) {
+    let t = CURRENT as f64 * traffic::DT + eta;
+    a.s = (target - a.length / 2.0 - a.v * t).max(a.length);
+}
+
+/// The zones where two agents' whole paths meet.
+fn full_zone(a: &Agent, b: &Agent) -> Option<[(f64, f64); 2]> {
+    conflict_zone(a, b, (0.0, a.path.length()), (0.0, b.path.length()))
+}
+
+fn attempt_one(rng: &mut ChaCha8Rng, template: Template, index: u64) -> Option<(Scenario, Summary)> {
+    let layout = templates::build(rng, template.map());
+    let mut agents: Vec<Agent> = Vec::new();
+    let n01 = |rng: &mut ChaCha8Rng, sd: f64| Normal::new(0.0, sd).unwrap().sample(rng);
+    let aggressiveness = n01(rng, 0.8);
+    let mut gap =
+        GapAcceptance { yielder: 0, critical_gap: 2.5, aggressiveness, noise: 0.6, hesitation_probability: 0.06 };
+    let routes = &layout.routes;
+    let pick = |rng: &mut ChaCha8Rng, f: &dyn Fn(&Route) -> bool| {
+        let v: Vec<&Route> = routes.iter().filter(|r| f(r)).collect();
+        (!v.is_empty()).then(|| v[rng.random_range(0..v.len())].clone())
+    };
+    let mut hidden_conflict = true;
+    // The pair: A (index 0) and B (index 1).
+    match template {
+        Template::UnprotectedLeft | Template::RightTurnPedestrian | Template::RightTurnCyclist => {
+            let maneuver = if template == Template::UnprotectedLeft { Maneuver::Left } else { Maneuver::Right };
+            let ra = pick(rng, &|r| r.maneuver == maneuver && !r.bike)?;
+            let speed = speed_limit(&layout, &ra);
+            let size = vehicle_size(rng);
+            let v = rng.random_range(0.5..0.9) * speed;
+            let mut a = agent_on(&layout, &ra, Kind::Vehicle, size, 0.0, v, speed * rng.random_range(0.85..1.05));
+            let stop = ra.stop_at.unwrap();
+            let eta_a = rng.random_range(1.5..4.5);
+            let b = match template {
+                Template::UnprotectedLeft => {
+                    // Oncoming: the straight route arriving from the opposite leg.
+                    let h_a = ra.path.heading(stop);
+                    let rb = pick(rng, &|r| {
+                        r.maneuver == Maneuver::Straight && !r.bike && {
+                            let s = r.stop_at.unwrap_or(0.0);
+                            geometry::wrap(r.path.heading(s) - h_a - PI).abs() < 0.5
+                        }
+                    })?;
+                    let sb = speed_limit(&layout, &rb);
+                    agent_on(
+                        &layout,
+                        &rb,
+                        Kind::Vehicle,
+                        vehicle_size(rng),
+                        0.0,
+                        sb * rng.random_range(0.8..1.0),
+                        sb * rng.random_range(0.9..1.1),
+                    )
+                }
+                Template::RightTurnPedestrian => {
+                    let exit_leg = ra.exit_leg?;
+                    let walks: Vec<_> = layout.walks.iter().filter(|w| w.leg == exit_leg).collect();
+                    let w = walks[rng.random_range(0..walks.len())].clone();
+                    let vp = rng.random_range(1.0..1.6);
+                    Agent::new(
+                        Kind::Pedestrian,
+                        rng.random_range(0.5..0.9),
+                        rng.random_range(0.5..0.9),
+                        w.path.clone(),
+                        0.0,
+                        vp,
+                        vp,
+                    )
+                }
+                _ => {
+                    let rb = pick(rng, &|r| r.bike && r.approach == ra.approach)?;
+                    let vc = rng.random_range(3.5..6.5);
+                    let mut b = agent_on(
+                        &layout,
+                        &rb,
+                        Kind::Cyclist,
+                        (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
+                        0.0,
+                        vc,
+                        vc,
+                    );
+                    b.stop_line = None;
+                    b
+                }
+            };
+            let _ = stop;
+            let z = full_zone(&a, &b)?;
+            gap.critical_gap = rng.random_range(1.0..2.0);
+            place(&mut a, z[0].0, eta_a);
+            let mut b = b;
+            place(&mut b, z[1].0, eta_a + gap.critical_gap + n01(rng, 1.2));
+            agents.push(a);
+            agents.push(b);
+        }
+        Template::StopSign | Template::CyclistStopSign => {
+            let cyclist = template == Template::CyclistStopSign;
+            let ra = pick(rng, &|r| r.stop_sign && !r.bike)?;
+            let (kind, size, vmax) = if cyclist {
+                (Kind::Cyclist, (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)), rng.random_range(3.5..6.0))
+            } else {
+                (Kind::Vehicle, vehicle_size(rng), speed_limit(&layout, &ra))
+            };
+            let stop = ra.stop_at.unwrap();
+            let mut a = agent_on(&layout, &ra, kind, size, 0.0, rng.random_range(0.0..0.5) * vmax, vmax);
+            a.s = (stop - size.0 / 2.0 - rng.random_range(1.0..15.0)).max(size.0);
+            // B: a major-road route whose path meets A's.
+            let candidates: Vec<Route> = routes.iter().filter(|r| r.major && !r.bike).cloned().collect();
+            let mut found = None;
+            for rb in candidates.iter() {
+                let sb = speed_limit(&layout, rb);
+                let probe = agent_on(&layout, rb, Kind::Vehicle, (4.6, 1.9), 0.0, sb, sb);
+                let ra_reach = (a.s, (a.s + 60.0).min(a.path.length()));
+                if let Some(z) = conflict_zone(&a, &probe, ra_reach, (0.0, probe.path.length())) {
+                    found = Some((rb.clone(), z[1].0));
+                    if rng.random_bool(0.5) {
+                        break;
+                    }
+                }
+            }
+            let (rb, zone_b) = found?;
+            let sb = speed_limit(&layout, &rb);
+            let mut b = agent_on(
+                &layout,
+                &rb,
+                Kind::Vehicle,
+                vehicle_size(rng),
+                0.0,
+                sb * rng.random_range(0.8..1.0),
+                sb * rng.random_range(0.9..1.1),
+            );
+            gap.critical_gap = rng.random_range(1.5..3.0);
+            // A decides once it has stopped at the line for 1 s: time B so
+            // that its arrival is near A's critical gap after that moment.
+            let to_line = (stop - a.s - a.length / 2.0).max(0.0);
+            let release = to_line / (a.v / 2.0).max(1.0) + 1.5;
+            place(&mut b, zone_b, release + gap.critical_gap + n01(rng, 1.2));
+            agents.push(a);
+            agents.push(b);
+        }
+        Template::Merge | Template::LaneChange => {
+            let ra = pick(rng, &|r| r.maneuver == Maneuver::Merge)?;
+            let speed = speed_limit(&layout, &ra);
+            let mut a = agent_on(
+                &layout,
+                &ra,
+                Kind::Vehicle,
+                vehicle_size(rng),
+                0.0,
+                speed * rng.random_range(0.7..0.95),
+                speed * rng.random_range(0.9..1.05),
+            );
+            // B: on the lane A joins.
+            let target = ra.pieces.last().unwrap().0;
+            let rb = pick(rng, &|r| {
+                r.maneuver == Maneuver::Straight
+                    && r.pieces.iter().any(|p| p.0 == target || layout.map.get(p.0).exit.contains(&target))
+            })?;
+            let mut b = agent_on(
+                &layout,
+                &rb,
+                Kind::Vehicle,
+                vehicle_size(rng),
+                0.0,
+                speed * rng.random_range(0.75..1.0),
+                speed * rng.random_range(0.9..1.1),
+            );
+            let za = full_zone(&a, &b)?;
+            let eta = rng.random_range(1.5..5.0);
+            gap.critical_gap = rng.random_range(0.8..1.8);
+            place(&mut a, za[0].0, eta);
+            place(&mut b, za[1].0, eta + gap.critical_gap + n01(rng, 1.0));
+            agents.push(a);
+            agents.push(b);
+        }
+        Template::Following => {
+            let r = pick(rng, &|r| r.maneuver == Maneuver::Straight && r.approach == 0)?;
+            let speed = speed_limit(&layout, &r);
+            let v = speed * rng.random_range(0.7..1.0);
+            let v_lead = v * rng.random_range(1.0..1.1);
+            let mut b =
+                agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), rng.random_range(50.0..80.0), v, v_lead);
+            let mut a =
+                agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), 0.0, v, v_lead * rng.random_range(0.97..1.1));
+            a.s = b.s - (a.length + b.length) / 2.0 - v * rng.random_range(1.6..3.0) - 2.0;
+            if rng.random_bool(0.5) {
+                // The leader stops for something we do not model, then goes on.
+                b.hidden_stop = Some((b.s + v * rng.random_range(2.0..5.0) + 10.0, rng.random_range(45..85)));
+            }
+            hidden_conflict = false;
+            agents.push(a);
+            agents.push(b);
+        }
+        Template::PedestrianCrossing => {
+            let w = layout.walks[rng.random_range(0..layout.walks.len())].clone();
+            let vp = rng.random_range(1.0..1.6);
+            let mut a = Agent::new(
+                Kind::Pedestrian,
+                rng.random_range(0.5..0.9),
+                rng.random_range(0.5..0.9),
+                w.path.clone(),
+                0.0,
+                vp,
+                vp,
+            );
+            let eta = rng.random_range(0.5..3.0);
+            let rb = pick(rng, &|r| r.maneuver == Maneuver::Straight)?;
+            let sb = speed_limit(&layout, &rb);
+            let mut b = agent_on(
+                &layout,
+                &rb,
+                Kind::Vehicle,
+                vehicle_size(rng),
+                0.0,
+                sb * rng.random_range(0.8..1.0),
+                sb * rng.random_range(0.9..1.1),
+            );
+            let za = full_zone(&a, &b)?;
+            gap.critical_gap = rng.random_range(1.5..3.0);
+            place(&mut a, za[0].0, eta);
+            place(&mut b, za[1].0, eta + gap.critical_gap + n01(rng, 1.2));
+            agents.push(a);
+            agents.push(b);
+        }
+    }
+    let pair = [0usize, 1usize];
+    // The pair must be on the map for all 91 steps.
+    if agents.iter().any(|a| a.s < 0.0 || a.s + a.v.max(a.v_desired) * 9.5 + a.length > a.path.length()) {
+        return None;
+    }
+
+    // Background traffic.
+    let n_background = rng.random_range(2..=12);
+    for _ in 0..n_background {
+        let r: f64 = rng.random();
+        let mut b = if r < 0.62 {
+            let route = pick(rng, &|r| !r.bike)?;
+            let speed = speed_limit(&layout, &route);
+            let mut b = agent_on(
+                &layout,
+                &route,
+                Kind::Vehicle,
+                vehicle_size(rng),
+                0.0,
+                speed * rng.random_range(0.5..1.0),
+                speed * rng.random_range(0.85..1.1),
+            );
+            b.s = rng.random_range(5.0..route.path.length() * 0.7);
+            b
+        } else if r < 0.77 && !layout.walks.is_empty() {
+            let w = &layout.walks[rng.random_range(0..layout.walks.len())];
+            let vp = rng.random_range(0.9..1.6);
+            let mut b = Agent::new(
+                Kind::Pedestrian,
+                rng.random_range(0.5..0.9),
+                rng.random_range(0.5..0.9),
+                w.path.clone(),
+                0.0,
+                vp,
+                vp,
+            );
+            b.s = rng.random_range(0.5..w.crossing.0);
+            b.parked = rng.random_bool(0.3);
+            b
+        } else if r < 0.87 {
+            let route = pick(rng, &|r| r.bike).or_else(|| pick(rng, &|r| !r.bike))?;
+            let vc = rng.random_range(3.0..6.0);
+            let mut b = agent_on(
+                &layout,
+                &route,
+                Kind::Cyclist,
+                (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
+                0.0,
+                vc,
+                vc,
+            );
+            b.s = rng.random_range(5.0..route.path.length() * 0.6);
+            b
+        } else if !layout.parking.is_empty() {
+            let (p, h) = layout.parking[rng.random_range(0..layout.parking.len())];
+            let size = vehicle_size(rng);
+            let path = geometry::Path::new(vec![p, [p[0] + h.cos(), p[1] + h.sin()]]);
+            let mut b = Agent::new(Kind::Vehicle, size.0.min(5.3), size.1.min(2.1), path, 0.0, 0.0, 1.0);
+            b.parked = true;
+            b
+        } else {
+            continue;
+        };
+        if b.kind != Kind::Pedestrian && !b.parked && rng.random_bool(0.15) {
+            b.appear = rng.random_range(1..40);
+        }
+        // Nobody queues in front of the pair on its own lanes: the pair's
+        // interaction should be with each other, not with a jam.
+        let ahead_of_pair = agents.iter().take(2).any(|p| {
+            b.pieces.iter().any(|bp| {
+                p.pieces.iter().any(|pp| {
+                    pp.0 == bp.0 && {
+                        let b_lane_s = bp.3 + (b.s - bp.1);
+                        let p_lane_s = pp.3 + (p.s - pp.1);
+                        b.s >= bp.1 && b.s <= bp.2 && (b_lane_s > p_lane_s || p.s < pp.1)
+                    }
+                })
+            })
+        });
+        if ahead_of_pair {
+            continue;
+        }
+        // Keep a clear distance to everyone at the start.
+        let (pb, hb) = b.position();
+        let clear = agents.iter().all(|o| {
+            let (po, ho) = o.position();
+            !boxes_overlap((pb, hb, b.length + 6.0, b.width + 1.0), (po, ho, o.length + 6.0, o.width + 1.0))
+        });
+        if clear {
+            agents.push(b);
+        }
+    }
+
+    // Conflicts between every two moving agents whose paths meet.
+    let mut conflicts = Vec::new();
+    for i in 0..agents.len() {
+        for j in i + 1..agents.len() {
+            let (a, b) = (&agents[i], &agents[j]);
+            if a.parked || b.parked {
+                continue;
+            }
+            if let Some(zones) = conflict_zone(a, b, reach(a), reach(b)) {
+                let is_pair = i == 0 && j == 1 && hidden_conflict;
+                conflicts.push(Conflict {
+                    agents: [i, j],
+                    zones,
+                    first: None,
+                    pair: is_pair.then(|| gap.clone()),
+                    hesitate_until: 0,
+                    decided_at: None,
+                });
+            }
+        }
+    }
+    if hidden_conflict && !conflicts.iter().any(|c| c.pair.is_some()) {
+        return None;
+    }
+
+    let cycle = layout.signal_cycle;
+    let groups: std::collections::HashMap<i64, usize> = layout.map.signals.iter().map(|s| (s.lane, s.group)).collect();
+    // For the signalised templates the pair's approach has green throughout.
+    let pair_group = agents[0].pieces.iter().find_map(|p| groups.get(&p.0).copied()).unwrap_or(0);
+    let signal_state = move |t: usize, lane: i64| -> (bool, bool) {
+        let Some((green, _)) = cycle else { return (true, false) };
+        let group = groups.get(&lane).copied().unwrap_or(0);
+        phase(green, t, group, pair_group)
+    };
+    let mut world = World { agents, conflicts, signal_go: Box::new(signal_state), pair, decision: Default::default() };
+    world.run(rng);
+
+    // Physics: no two boxes may overlap at any step.
+    let agents = &world.agents;
+    for t in 0..STEPS {
+        for i in 0..agents.len() {
+            let Some((pi, hi, _)) = agents[i].states[t] else { continue };
+            for j in i + 1..agents.len() {
+                let Some((pj, hj, _)) = agents[j].states[t] else { continue };
+                if geometry::dist(pi, pj) < 15.0
+                    && boxes_overlap(
+                        (pi, hi, agents[i].length, agents[i].width),
+                        (pj, hj, agents[j].length, agents[j].width),
+                    )
+                {
+                    return None;
+                }
+            }
+        }
+    }
+    // The pair is there throughout.
+    if pair.iter().any(|&k| agents[k].states.iter().any(|s| s.is_none())) {
+        return None;
+    }
+    Some(write_scenario(rng, &layout, &world, template, index))
+}
+
+/// Signal phase: (may go, caution). Two groups alternate green, 3 s yellow,
+/// 1 s all red; the pair's group is green from the start for 10+ s.
+fn phase(green: f64, t: usize, group: usize, pair_group: usize) -> (bool, bool) {
+    let cycle = 2.0 * (green + 4.0);
+    let time = t as f64 * traffic::DT;
+    let local = (time + if group == pair_group { 0.0 } else { green + 4.0 }).rem_euclid(cycle);
+    if local < green {
+        (true, false)
+    } else if local < green + 3.0 {
+        (false, true)
+    } else {
+        (false, false)
+    }
+}
+
+fn write_scenario(
+    rng: &mut ChaCha8Rng,
+    layout: &Layout,
+    world: &World,
+    template: Template,
+    index: u64,
+) -> (Scenario, Summary) {
+    let rot = rng.random_range(-PI..PI);
+    let (c, s) = (rot.cos(), rot.sin());
+    let (tx, ty) = (rng.random_range(-9000.0..9000.0), rng.random_range(-9000.0..9000.0));
+    let (gx, gy, gz) = (rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02), rng.random_range(-50.0..50.0));
+    let to_world = move |p: P2| -> P2 { [tx + c * p[0] - s * p[1], ty + s * p[0] + c * p[1]] };
+    let z_at = move |p: P2| gz + gx * p[0] + gy * p[1];
+    let map_point = |p: P2| {
+        let w = to_world(p);
+        MapPoint { x: Some(w[0]), y: Some(w[1]), z: Some(z_at(p)) }
+    };
+    let agents = &world.agents;
+    let mut order: Vec<usize> = (0..agents.len()).collect();
+    order.shuffle(rng);
+    let mut ids: Vec<i32> = Vec::new();
+    while ids.len() < agents.len() {
+        let id = rng.random_range(1..6000);
+        if !ids.contains(&id) {
+            ids.push(id);
+        }
+    }
+    // SDC: sometimes one of the pair, else a vehicle there throughout.
+    let full = |k: usize| agents[k].states.iter().all(|s| s.is_some());
+    let vehicles_full: Vec<usize> =
+        (2..agents.len()).filter(|&k| agents[k].kind == Kind::Vehicle && full(k) && !agents[k].parked).collect();
+    let pair_vehicles: Vec<usize> = (0..2).filter(|&k| agents[k].kind == Kind::Vehicle).collect();
+    let sdc = if !pair_vehicles.is_empty() && (rng.random_bool(0.3) || vehicles_full.is_empty()) {
+        pair_vehicles[rng.random_range(0..pair_vehicles.len())]
+    } else if !vehicles_full.is_empty() {
+        vehicles_full[rng.random_range(0..vehicles_full.len())]
+    } else {
+        (0..agents.len()).find(|&k| agents[k].kind == Kind::Vehicle && full(k)).unwrap_or(0)
+    };
+    // About 10% of scenarios lose 1-6 future steps of one pair agent (never the SDC).
+    let dropout = (rng.random_bool(0.1)).then(|| {
+        let k = if sdc == 0 {
+            1
+        } else if sdc == 1 {
+            0
+        } else {
+            rng.random_range(0..2)
+        };
+        let start = rng.random_range(20..80);
+        (k, start, start + rng.random_range(1..=6))
+    });
+    let pos_sd = rng.random_range(0.02..0.04);
+    let head_sd = rng.random_range(0.004..0.03);
+    let vel_sd = rng.random_range(0.02..0.03);
+    let tracks: Vec<Track> = order
+        .iter()
+        .map(|&k| {
+            let a = &agents[k];
+            let object_type = match a.kind {
+                Kind::Vehicle => waymo::track::ObjectType::TypeVehicle,
+                Kind::Pedestrian => waymo::track::ObjectType::TypePedestrian,
+                Kind::Cyclist => waymo::track::ObjectType::TypeCyclist,
+            };
+            let height = match a.kind {
+                Kind::Vehicle => 1.6,
+                Kind::Pedestrian => 1.75,
+                Kind::Cyclist => 1.7,
+            };
+            let states = (0..STEPS)
+                .map(|t| {
+                    let dropped = dropout.is_some_and(|(dk, s0, s1)| dk == k && (s0..s1).contains(&t));
+                    match a.states[t] {
+                        Some((p, h, v)) if !dropped => {
+                            let noisy = [p[0] + n(rng, pos_sd), p[1] + n(rng, pos_sd)];
+                            let w = to_world(noisy);
+                            let heading = geometry::wrap(h + rot + n(rng, head_sd));
+                            let vx = v * (h + rot).cos() + n(rng, vel_sd);
+                            let vy = v * (h + rot).sin() + n(rng, vel_sd);
+                            ObjectState {
+                                center_x: Some(w[0]),
+                                center_y: Some(w[1]),
+                                center_z: Some(z_at(p) + height / 2.0),
+                                length: Some(a.length as f32),
+                                width: Some(a.width as f32),
+                                height: Some(height as f32),
+                                heading: Some(heading as f32),
+                                velocity_x: Some(vx as f32),
+                                velocity_y: Some(vy as f32),
+                                valid: Some(true),
+                            }
+                        }
+                        _ => ObjectState {
+                            center_z: Some(-rng.random_range(1e-4..1e-2)),
+                            valid: Some(false),
+                            ..Default::default()
+                        },
+                    }
+                })
+                .collect();
+            Track { id: Some(ids[k]), object_type: Some(object_type as i32), states }
+        })
+        .collect();
+    let track_index = |k: usize| order.iter().position(|&o| o == k).unwrap() as i32;
+    let dynamic_map_states = (0..STEPS)
+        .map(|t| DynamicMapState {
+            lane_states: layout
+                .map
+                .signals
+                .iter()
+                .map(|sl| {
+                    let (go, caution) = (world.signal_go)(t, sl.lane);
+                    let state = if go {
+                        waymo::traffic_signal_lane_state::State::LaneStateGo
+                    } else if caution {
+                        waymo::traffic_signal_lane_state::State::LaneStateCaution
+                    } else {
+                        waymo::traffic_signal_lane_state::State::LaneStateStop
+                    };
+                    TrafficSignalLaneState {
+                        lane: Some(sl.lane),
+                        state: Some(state as i32),
+                        stop_point: Some(map_point(sl.stop_point)),
+                    }
+                })
+                .collect(),
+        })
+        .collect();
+    let mut ttp = [track_index(0), track_index(1)];
+    ttp.sort();
+    let mut ooi = vec![ids[0], ids[1]];
+    if rng.random_bool(0.5) {
+        ooi.reverse();
+    }
+    let scenario_id = format!("{:016x}", rng.random::<u64>());
+    let mut timestamps = vec![0.0];
+    for t in 1..STEPS {
+        timestamps.push(((t as f64 * 0.1 + n(rng, 0.0005)) * 1e5).round() / 1e5);
+    }
+    let scenario = Scenario {
+        scenario_id: Some(scenario_id.clone()),
+        timestamps_seconds: timestamps,
+        current_time_index: Some(CURRENT as i32),
+        tracks,
+        dynamic_map_states,
+        map_features: layout.map.features(&map_point),
+        sdc_track_index: Some(track_index(sdc)),
+        objects_of_interest: ooi,
+        tracks_to_predict: ttp
+            .iter()
+            .map(|&ti| RequiredPrediction {
+                track_index: Some(ti),
+                difficulty: Some(if rng.random_bool(0.7) { 1 } else { 2 }),
+            })
+            .collect(),
+    };
+    let pair_class = match (agents[0].kind, agents[1].kind) {
+        (Kind::Pedestrian, _) | (_, Kind::Pedestrian) => "PED",
+        (Kind::Cyclist, _) | (_, Kind::Cyclist) => "CYC",
+        _ => "VV",
+    };
+    let summary = Summary {
+        index,
+        scenario_id,
+        template,
+        map: layout.kind,
+        pair_class,
+        a_id: ids[0],
+        b_id: ids[1],
+        a_waited: waited(&agents[0]),
+        b_waited: waited(&agents[1]),
+        first: world.decision.first.map(|k| if k == 0 { "A" } else { "B" }),
+        gap_s: world.decision.gap_s,
+        hesitated: world.decision.hesitated,
+        sdc_in_pair: sdc < 2,
+        tracks: agents.len(),
+        attempts: 0,
+    };
+    (scenario, summary)
+}
+
+/// An agent "waited" when its partner held it back (for half a second or
+/// more) and it slowed well below its speed at the current step.
+fn waited(a: &Agent) -> bool {
+    let speed = |t: usize| a.states[t].map_or(0.0, |s| s.2);
+    let min_future = (CURRENT..STEPS).map(speed).fold(f64::INFINITY, f64::min);
+    a.pair_binding_steps >= 5 && min_future < 0.6 * speed(CURRENT) + 0.5
+}
+
+fn n(rng: &mut ChaCha8Rng, sd: f64) -> f64 {
+    Normal::new(0.0, sd).unwrap().sample(rng)
+}

@@ -1,0 +1,149 @@
+//! `air2-train simulate`: what it writes reads back through the project's
+//! WOMD reader as valid scenes, is reproducible for a seed, has no two boxes
+//! overlapping at any step, keeps accelerations physical, and produces pairs
+//! whose outcomes are jointly correlated.
+
+use std::path::Path;
+use std::process::Command;
+
+use air2::proto::waymo::Scenario;
+use air2::scene::{AgentType, Limits, Scene};
+use air2::tfrecord::read_scenarios;
+
+fn simulate(dir: &Path, name: &str, n: u32, seed: u32, extra: &[&str]) -> (Vec<u8>, String) {
+    let out = dir.join(name);
+    let o = Command::new(env!("CARGO_BIN_EXE_air2-train"))
+        .args(["simulate", "--scenarios", &n.to_string(), "--seed", &seed.to_string(), "--out"])
+        .arg(&out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (std::fs::read(&out).unwrap(), String::from_utf8(o.stdout).unwrap())
+}
+
+/// Separating-axis overlap of two boxes (centre, heading, length, width),
+/// written independently of the simulator's own check.
+fn overlap(a: ([f64; 2], f64, f64, f64), b: ([f64; 2], f64, f64, f64)) -> bool {
+    let corners = |(c, h, l, w): ([f64; 2], f64, f64, f64)| {
+        let (ch, sh) = (h.cos(), h.sin());
+        [(0.5, 0.5), (0.5, -0.5), (-0.5, -0.5), (-0.5, 0.5)]
+            .map(|(u, v)| [c[0] + u * l * ch - v * w * sh, c[1] + u * l * sh + v * w * ch])
+    };
+    let (ca, cb) = (corners(a), corners(b));
+    [a.1, a.1 + std::f64::consts::FRAC_PI_2, b.1, b.1 + std::f64::consts::FRAC_PI_2].iter().all(|&h| {
+        let (ax, ay) = (h.cos(), h.sin());
+        let span = |cs: &[[f64; 2]; 4]| {
+            cs.iter()
+                .map(|p| p[0] * ax + p[1] * ay)
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |m, v| (m.0.min(v), m.1.max(v)))
+        };
+        let ((a0, a1), (b0, b1)) = (span(&ca), span(&cb));
+        a1 >= b0 && b1 >= a0
+    })
+}
+
+fn check_scenario(s: &Scenario) {
+    let scene = Scene::from_womd(s, &Limits::default(), "scenario").expect("reads back as a valid scene");
+    assert_eq!(s.timestamps_seconds.len(), 91);
+    assert_eq!(s.dynamic_map_states.len(), 91);
+    assert_eq!(scene.current_index, 10);
+    let pair = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest").expect("a predictable pair");
+    assert_eq!(s.tracks_to_predict.len(), 2);
+    let mut ttp: Vec<i64> = scene.tracks_to_predict.clone();
+    ttp.sort();
+    let mut ooi = scene.objects_of_interest.clone();
+    ooi.sort();
+    assert_eq!(ttp, ooi, "tracks_to_predict are the pair");
+    let sdc = scene.agents.iter().position(|a| a.is_sdc).expect("an SDC");
+    assert_eq!(scene.agents[sdc].agent_type, AgentType::Vehicle);
+    assert!(scene.agents[sdc].states.iter().all(|st| st.valid), "the SDC is valid throughout");
+    assert!(pair.iter().any(|&p| scene.agents[p].agent_type == AgentType::Vehicle));
+    // No two boxes overlap at any step (shrunk by the 2-4 cm position noise).
+    for t in 0..91 {
+        let boxes: Vec<_> = scene
+            .agents
+            .iter()
+            .filter_map(|a| {
+                let st = a.states[t];
+                st.valid.then(|| {
+                    ([st.x, st.y], f64::from(st.heading), f64::from(st.length) - 0.2, f64::from(st.width) - 0.2)
+                })
+            })
+            .collect();
+        for i in 0..boxes.len() {
+            for j in i + 1..boxes.len() {
+                assert!(!overlap(boxes[i], boxes[j]), "{}: boxes overlap at step {t}", scene.scenario_id);
+            }
+        }
+    }
+    // Physical accelerations: speed (from the velocity fields) over 0.5 s.
+    for a in &scene.agents {
+        for t in 0..86 {
+            let (s0, s1) = (a.states[t], a.states[t + 5]);
+            if s0.valid && s1.valid && (t + 1..t + 5).all(|k| a.states[k].valid) {
+                let acc = (s1.speed() - s0.speed()) / 0.5;
+                assert!(acc.abs() < 7.0, "{}: agent {} accelerates {acc} m/s² at step {t}", scene.scenario_id, a.id);
+            }
+        }
+    }
+}
+
+#[test]
+fn scenarios_read_back_are_valid_and_physical() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, _) = simulate(dir.path(), "a.tfrecord", 60, 11, &[]);
+    let scenarios = read_scenarios(dir.path().join("a.tfrecord")).unwrap();
+    assert_eq!(scenarios.len(), 60);
+    for s in &scenarios {
+        check_scenario(s);
+    }
+}
+
+#[test]
+fn output_is_deterministic_for_a_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, _) = simulate(dir.path(), "a.tfrecord", 12, 5, &[]);
+    let (b, _) = simulate(dir.path(), "b.tfrecord", 12, 5, &[]);
+    let (c, _) = simulate(dir.path(), "c.tfrecord", 12, 6, &[]);
+    assert!(a == b, "same seed, same bytes");
+    assert!(a != c, "another seed, other scenarios");
+    // Scenario i depends only on (seed, i): a shorter run is a prefix.
+    let (d, _) = simulate(dir.path(), "d.tfrecord", 5, 5, &[]);
+    assert!(a.starts_with(&d));
+}
+
+#[test]
+fn stats_show_correlated_outcomes_and_the_pair_type_mix() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, stdout) = simulate(dir.path(), "s.tfrecord", 250, 21, &["--stats"]);
+    let stats: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let all = &stats["all"];
+    let f = |k: &str| all[k].as_f64().unwrap();
+    assert_eq!(all["scenarios"], 250);
+    // Each agent's own future is multimodal ...
+    assert!((0.25..0.75).contains(&f("p_a_goes")), "{all}");
+    assert!((0.25..0.85).contains(&f("p_b_goes")), "{all}");
+    // ... while the joint is far from the product of the marginals.
+    assert!(f("p_both_go") < 0.6 * f("p_both_go_if_independent"), "{all}");
+    assert!(f("p_both_wait") < 0.6 * f("p_both_wait_if_independent"), "{all}");
+    let classes = &all["pair_classes"];
+    let c = |k: &str| classes[k].as_f64().unwrap();
+    assert!(
+        (0.5..0.7).contains(&c("VV")) && (0.12..0.28).contains(&c("PED")) && (0.12..0.28).contains(&c("CYC")),
+        "{classes}"
+    );
+    for t in [
+        "unprotected_left",
+        "stop_sign",
+        "merge",
+        "lane_change",
+        "following",
+        "right_turn_pedestrian",
+        "pedestrian_crossing",
+        "right_turn_cyclist",
+        "cyclist_stop_sign",
+    ] {
+        assert!(stats[t]["scenarios"].as_u64().unwrap() > 5, "template {t} is generated");
+    }
+}
