@@ -10,9 +10,12 @@
 //! Data flows one way: bytes ([`tfrecord`], [`proto`]) -> a validated
 //! [`scene::Scene`] -> images ([`raster`]) -> the network ([`runtime`]).
 
+pub mod anchors;
+pub mod features;
 pub mod fixture;
 pub mod proto;
 pub mod raster;
 pub mod runtime;
 pub mod scene;
+pub mod spline;
 pub mod tfrecord;
