@@ -144,6 +144,11 @@ fn stats(summaries: &[simulate::Summary]) -> serde_json::Value {
     for s in summaries {
         by.entry(serde_json::to_value(s.template).unwrap().as_str().unwrap().to_string()).or_default().push(s);
         by.entry("all".into()).or_default().push(s);
+        // The templates where the pair resolves a conflict (not following,
+        // not independent).
+        if !matches!(s.template, simulate::Template::Following | simulate::Template::Independent) {
+            by.entry("all_conflicts".into()).or_default().push(s);
+        }
     }
     let mut out = serde_json::Map::new();
     for (name, v) in by {

@@ -124,9 +124,16 @@ fn stats_show_correlated_outcomes_and_the_pair_type_mix() {
     // Each agent's own future is multimodal ...
     assert!((0.25..0.75).contains(&f("p_a_goes")), "{all}");
     assert!((0.25..0.85).contains(&f("p_b_goes")), "{all}");
-    // ... while the joint is far from the product of the marginals.
-    assert!(f("p_both_go") < 0.6 * f("p_both_go_if_independent"), "{all}");
-    assert!(f("p_both_wait") < 0.6 * f("p_both_wait_if_independent"), "{all}");
+    // ... while, where the pair resolves a conflict, the joint is far from
+    // the product of the marginals: both-go and both-wait are rare.
+    let conflicts = &stats["all_conflicts"];
+    let g = |k: &str| conflicts[k].as_f64().unwrap();
+    assert!(g("p_both_go") < 0.5 * g("p_both_go_if_independent"), "{conflicts}");
+    assert!(g("p_both_wait") < 0.5 * g("p_both_wait_if_independent"), "{conflicts}");
+    // Following is correlated the other way: the follower waits with the leader.
+    let follow = &stats["following"];
+    let h = |k: &str| follow[k].as_f64().unwrap();
+    assert!(h("p_both_wait") > h("p_both_wait_if_independent"), "{follow}");
     let classes = &all["pair_classes"];
     let c = |k: &str| classes[k].as_f64().unwrap();
     assert!(
@@ -136,14 +143,17 @@ fn stats_show_correlated_outcomes_and_the_pair_type_mix() {
     for t in [
         "unprotected_left",
         "stop_sign",
+        "all_way_stop",
         "merge",
         "lane_change",
         "following",
+        "independent",
         "right_turn_pedestrian",
         "pedestrian_crossing",
         "right_turn_cyclist",
         "cyclist_stop_sign",
+        "cyclist_left_turn",
     ] {
-        assert!(stats[t]["scenarios"].as_u64().unwrap() > 5, "template {t} is generated");
+        assert!(stats[t]["scenarios"].as_u64().unwrap() >= 5, "template {t} is generated: {}", stats[t]);
     }
 }

@@ -37,6 +37,7 @@ const CURRENT: usize = 10;
 pub enum Template {
     UnprotectedLeft,
     StopSign,
+    AllWayStop,
     Merge,
     LaneChange,
     Following,
@@ -44,16 +45,27 @@ pub enum Template {
     PedestrianCrossing,
     RightTurnCyclist,
     CyclistStopSign,
+    CyclistLeftTurn,
+    /// A pair whose paths do not meet (as WOMD has too).
+    Independent,
 }
 
 impl Template {
-    fn map(self) -> MapKind {
+    fn map(self, rng: &mut ChaCha8Rng) -> MapKind {
+        let one_of = |opts: &[MapKind], rng: &mut ChaCha8Rng| opts[rng.random_range(0..opts.len())];
         match self {
-            Self::UnprotectedLeft | Self::RightTurnPedestrian | Self::RightTurnCyclist => MapKind::Signal4,
+            Self::UnprotectedLeft => one_of(&[MapKind::Signal4, MapKind::Signal4, MapKind::StopT], rng),
+            Self::RightTurnPedestrian => one_of(&[MapKind::Signal4, MapKind::StopT], rng),
+            Self::RightTurnCyclist | Self::CyclistLeftTurn => MapKind::Signal4,
             Self::StopSign | Self::CyclistStopSign => MapKind::StopT,
+            Self::AllWayStop => MapKind::AllWay4,
             Self::Merge => MapKind::Merge,
-            Self::LaneChange | Self::Following => MapKind::Multilane,
+            Self::LaneChange => MapKind::Multilane,
+            Self::Following => one_of(&[MapKind::Multilane, MapKind::Signal4, MapKind::Midblock], rng),
             Self::PedestrianCrossing => MapKind::Midblock,
+            Self::Independent => {
+                one_of(&[MapKind::Signal4, MapKind::StopT, MapKind::Midblock, MapKind::Multilane], rng)
+            }
         }
     }
 }
@@ -92,10 +104,10 @@ fn mix(seed: u64, index: u64, attempt: u64) -> u64 {
 pub fn generate(seed: u64, index: u64) -> (Scenario, Summary) {
     // The template is drawn once per index, so retries keep the mix of
     // templates (and pair types) what `pick_template` says.
-    let template = pick_template(&mut ChaCha8Rng::seed_from_u64(mix(seed, index, u64::MAX)));
+    let (template, class) = pick_template(&mut ChaCha8Rng::seed_from_u64(mix(seed, index, u64::MAX)));
     for attempt in 0..200 {
         let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, index, attempt));
-        if let Some((scenario, mut summary)) = attempt_one(&mut rng, template, index) {
+        if let Some((scenario, mut summary)) = attempt_one(&mut rng, template, class, index) {
             summary.attempts = attempt as usize + 1;
             return (scenario, summary);
         }
@@ -103,25 +115,22 @@ pub fn generate(seed: u64, index: u64) -> (Scenario, Summary) {
     panic!("no valid scenario in 200 attempts for seed {seed} index {index}");
 }
 
-fn pick_template(rng: &mut ChaCha8Rng) -> Template {
+/// Pair class (VV 60%, with a pedestrian 20%, with a cyclist 20%), then a
+/// template of that class.
+fn pick_template(rng: &mut ChaCha8Rng) -> (Template, Kind) {
+    use Template::*;
     let r: f64 = rng.random();
-    let pick = |opts: &[Template], rng: &mut ChaCha8Rng| opts[rng.random_range(0..opts.len())];
-    if r < 0.6 {
-        pick(
-            &[
-                Template::UnprotectedLeft,
-                Template::StopSign,
-                Template::Merge,
-                Template::LaneChange,
-                Template::Following,
-            ],
-            rng,
-        )
+    let (opts, class): (&[Template], Kind) = if r < 0.6 {
+        (&[UnprotectedLeft, StopSign, AllWayStop, Merge, LaneChange, Following, Independent], Kind::Vehicle)
     } else if r < 0.8 {
-        pick(&[Template::RightTurnPedestrian, Template::PedestrianCrossing], rng)
+        (
+            &[RightTurnPedestrian, RightTurnPedestrian, PedestrianCrossing, PedestrianCrossing, Independent],
+            Kind::Pedestrian,
+        )
     } else {
-        pick(&[Template::RightTurnCyclist, Template::CyclistStopSign], rng)
-    }
+        (&[RightTurnCyclist, CyclistStopSign, CyclistLeftTurn, Independent], Kind::Cyclist)
+    };
+    (opts[rng.random_range(0..opts.len())], class)
 }
 
 fn vehicle_size(rng: &mut ChaCha8Rng) -> (f64, f64) {
@@ -162,24 +171,36 @@ fn full_zone(a: &Agent, b: &Agent) -> Option<[(f64, f64); 2]> {
     conflict_zone(a, b, (0.0, a.path.length()), (0.0, b.path.length()))
 }
 
-fn attempt_one(rng: &mut ChaCha8Rng, template: Template, index: u64) -> Option<(Scenario, Summary)> {
-    let layout = templates::build(rng, template.map());
+fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64) -> Option<(Scenario, Summary)> {
+    let map_kind = template.map(rng);
+    let layout = templates::build(rng, map_kind);
     let mut agents: Vec<Agent> = Vec::new();
     let n01 = |rng: &mut ChaCha8Rng, sd: f64| Normal::new(0.0, sd).unwrap().sample(rng);
     let aggressiveness = n01(rng, 0.8);
-    let mut gap =
-        GapAcceptance { yielder: 0, critical_gap: 2.5, aggressiveness, noise: 0.6, hesitation_probability: 0.06 };
+    let mut gap = GapAcceptance {
+        yielder: 0,
+        critical_gap: 2.5,
+        aggressiveness,
+        noise: 0.6,
+        hesitation_probability: 0.06,
+        all_way: false,
+    };
     let routes = &layout.routes;
     let pick = |rng: &mut ChaCha8Rng, f: &dyn Fn(&Route) -> bool| {
         let v: Vec<&Route> = routes.iter().filter(|r| f(r)).collect();
         (!v.is_empty()).then(|| v[rng.random_range(0..v.len())].clone())
     };
     let mut hidden_conflict = true;
+    let mut yellow_at: Option<f64> = None;
     // The pair: A (index 0) and B (index 1).
     match template {
-        Template::UnprotectedLeft | Template::RightTurnPedestrian | Template::RightTurnCyclist => {
-            let maneuver = if template == Template::UnprotectedLeft { Maneuver::Left } else { Maneuver::Right };
-            let ra = pick(rng, &|r| r.maneuver == maneuver && !r.bike)?;
+        Template::UnprotectedLeft
+        | Template::CyclistLeftTurn
+        | Template::RightTurnPedestrian
+        | Template::RightTurnCyclist => {
+            let left = matches!(template, Template::UnprotectedLeft | Template::CyclistLeftTurn);
+            let maneuver = if left { Maneuver::Left } else { Maneuver::Right };
+            let ra = pick(rng, &|r| r.maneuver == maneuver && !r.bike && !r.stop_sign)?;
             let speed = speed_limit(&layout, &ra);
             let size = vehicle_size(rng);
             let v = rng.random_range(0.5..0.9) * speed;
@@ -187,11 +208,33 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, index: u64) -> Option<(
             let stop = ra.stop_at.unwrap();
             let eta_a = rng.random_range(1.5..4.5);
             let b = match template {
+                Template::CyclistLeftTurn => {
+                    // An oncoming cyclist going straight in the bike lane.
+                    let h_a = ra.path.heading(stop);
+                    let rb = pick(rng, &|r| {
+                        r.bike && {
+                            let s = r.stop_at.unwrap_or(0.0);
+                            geometry::wrap(r.path.heading(s) - h_a - PI).abs() < 0.5
+                        }
+                    })?;
+                    let vc = rng.random_range(3.5..6.5);
+                    let mut b = agent_on(
+                        &layout,
+                        &rb,
+                        Kind::Cyclist,
+                        (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
+                        0.0,
+                        vc,
+                        vc,
+                    );
+                    b.stop_line = None;
+                    b
+                }
                 Template::UnprotectedLeft => {
                     // Oncoming: the straight route arriving from the opposite leg.
                     let h_a = ra.path.heading(stop);
                     let rb = pick(rng, &|r| {
-                        r.maneuver == Maneuver::Straight && !r.bike && {
+                        r.maneuver == Maneuver::Straight && !r.bike && !r.stop_sign && {
                             let s = r.stop_at.unwrap_or(0.0);
                             geometry::wrap(r.path.heading(s) - h_a - PI).abs() < 0.5
                         }
@@ -328,18 +371,114 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, index: u64) -> Option<(
             agents.push(b);
         }
         Template::Following => {
-            let r = pick(rng, &|r| r.maneuver == Maneuver::Straight && r.approach == 0)?;
+            let junction = layout.kind == MapKind::Signal4;
+            let r = pick(rng, &|r| {
+                r.maneuver == Maneuver::Straight && !r.bike && !r.stop_sign && (junction || r.approach == 0)
+            })?;
             let speed = speed_limit(&layout, &r);
             let v = speed * rng.random_range(0.7..1.0);
             let v_lead = v * rng.random_range(1.0..1.1);
-            let mut b =
-                agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), rng.random_range(50.0..80.0), v, v_lead);
+            // At a junction the leader meets a light turning yellow (stop or
+            // go); elsewhere it sometimes stops for something not modelled.
+            let lead_s = match r.stop_at {
+                Some(stop) if junction => stop - v * rng.random_range(2.0..6.0),
+                _ => rng.random_range(50.0..80.0),
+            };
+            let mut b = agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), lead_s, v, v_lead);
             let mut a =
                 agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), 0.0, v, v_lead * rng.random_range(0.97..1.1));
             a.s = b.s - (a.length + b.length) / 2.0 - v * rng.random_range(1.6..3.0) - 2.0;
-            if rng.random_bool(0.5) {
-                // The leader stops for something we do not model, then goes on.
+            if junction {
+                yellow_at = Some(rng.random_range(2.0..5.0));
+            } else if rng.random_bool(0.5) {
                 b.hidden_stop = Some((b.s + v * rng.random_range(2.0..5.0) + 10.0, rng.random_range(45..85)));
+            }
+            hidden_conflict = false;
+            agents.push(a);
+            agents.push(b);
+        }
+        Template::AllWayStop => {
+            let ra = pick(rng, &|r| r.stop_sign && !r.bike)?;
+            let rb = pick(rng, &|r| r.stop_sign && !r.bike && r.approach != ra.approach)?;
+            let mut pair_agents = Vec::new();
+            let lead = rng.random_range(0.0..2.5);
+            for (k, r) in [&ra, &rb].into_iter().enumerate() {
+                let speed = speed_limit(&layout, r);
+                let v = rng.random_range(0.3..0.7) * speed;
+                let mut x = agent_on(&layout, r, Kind::Vehicle, vehicle_size(rng), 0.0, v, speed);
+                let arrive = 1.0 + if k == 0 { lead } else { rng.random_range(0.0..2.5) };
+                // Decelerating to the line: distance about v t / 2.
+                x.s = (r.stop_at.unwrap() - x.length / 2.0 - v * arrive / 2.0).max(x.length);
+                pair_agents.push(x);
+            }
+            full_zone(&pair_agents[0], &pair_agents[1])?;
+            gap.all_way = true;
+            agents.extend(pair_agents);
+        }
+        Template::Independent => {
+            let a = match class {
+                Kind::Pedestrian if !layout.walks.is_empty() => {
+                    let w = &layout.walks[rng.random_range(0..layout.walks.len())];
+                    let vp = rng.random_range(0.9..1.6);
+                    let mut a = Agent::new(
+                        Kind::Pedestrian,
+                        rng.random_range(0.5..0.9),
+                        rng.random_range(0.5..0.9),
+                        w.path.clone(),
+                        0.0,
+                        vp,
+                        vp,
+                    );
+                    a.s = rng.random_range(0.5..5.0);
+                    a
+                }
+                Kind::Pedestrian => return None,
+                Kind::Cyclist => {
+                    let r = pick(rng, &|r| r.bike).or_else(|| pick(rng, &|r| !r.bike && !r.stop_sign))?;
+                    let vc = rng.random_range(3.0..6.0);
+                    let mut a = agent_on(
+                        &layout,
+                        &r,
+                        Kind::Cyclist,
+                        (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
+                        0.0,
+                        vc,
+                        vc,
+                    );
+                    a.s = rng.random_range(5.0..r.path.length() * 0.3);
+                    a
+                }
+                Kind::Vehicle => {
+                    let r = pick(rng, &|r| !r.bike)?;
+                    let speed = speed_limit(&layout, &r);
+                    let mut a = agent_on(
+                        &layout,
+                        &r,
+                        Kind::Vehicle,
+                        vehicle_size(rng),
+                        0.0,
+                        speed * rng.random_range(0.6..1.0),
+                        speed,
+                    );
+                    a.s = rng.random_range(5.0..r.path.length() * 0.3);
+                    a
+                }
+            };
+            let rb = pick(rng, &|r| !r.bike)?;
+            let speed = speed_limit(&layout, &rb);
+            let mut b = agent_on(
+                &layout,
+                &rb,
+                Kind::Vehicle,
+                vehicle_size(rng),
+                0.0,
+                speed * rng.random_range(0.6..1.0),
+                speed,
+            );
+            b.s = rng.random_range(5.0..rb.path.length() * 0.3);
+            let shared = a.pieces.iter().any(|p| b.pieces.iter().any(|q| q.0 == p.0));
+            if shared || full_zone(&a, &b).is_some() {
+                return None;
             }
             hidden_conflict = false;
             agents.push(a);
@@ -502,7 +641,9 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, index: u64) -> Option<(
     let signal_state = move |t: usize, lane: i64| -> (bool, bool) {
         let Some((green, _)) = cycle else { return (true, false) };
         let group = groups.get(&lane).copied().unwrap_or(0);
-        phase(green, t, group, pair_group)
+        // The pair's group turns yellow at `yellow_at` s when asked to.
+        let shift = yellow_at.map_or(0.0, |y| green - y);
+        phase(green, t, group, pair_group, shift)
     };
     let mut world = World { agents, conflicts, signal_go: Box::new(signal_state), pair, decision: Default::default() };
     world.run(rng);
@@ -533,10 +674,11 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, index: u64) -> Option<(
 }
 
 /// Signal phase: (may go, caution). Two groups alternate green, 3 s yellow,
-/// 1 s all red; the pair's group is green from the start for 10+ s.
-fn phase(green: f64, t: usize, group: usize, pair_group: usize) -> (bool, bool) {
+/// 1 s all red; the pair's group is green from the start (for 14+ s, or
+/// until `shift` brings its yellow forward).
+fn phase(green: f64, t: usize, group: usize, pair_group: usize, shift: f64) -> (bool, bool) {
     let cycle = 2.0 * (green + 4.0);
-    let time = t as f64 * traffic::DT;
+    let time = t as f64 * traffic::DT + shift;
     let local = (time + if group == pair_group { 0.0 } else { green + 4.0 }).rem_euclid(cycle);
     if local < green {
         (true, false)

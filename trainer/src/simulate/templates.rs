@@ -14,6 +14,8 @@ use super::map::{LaneType, Map, RoadEdgeType, RoadLineType, SPACING, SignalLane,
 #[serde(rename_all = "snake_case")]
 pub enum MapKind {
     Signal4,
+    /// Four-way junction with a stop sign on every approach.
+    AllWay4,
     StopT,
     Merge,
     Midblock,
@@ -111,6 +113,10 @@ const LEG_LENGTH: f64 = 170.0;
 
 /// A junction of 3 or 4 legs around the origin.
 fn junction<R: Rng>(rng: &mut R, legs: usize, signal: bool) -> Layout {
+    let all_way = legs == 4 && !signal;
+    // Which approaches have a stop sign: every one at an all-way stop, the
+    // minor leg (1) of a T.
+    let stop_leg = |i: usize| all_way || (legs == 3 && i == 1);
     let mut map = Map::new(rng.random_range(100..400));
     let w = rng.random_range(3.2..3.9);
     let speed = [25.0, 30.0, 35.0, 40.0][rng.random_range(0..4)];
@@ -285,8 +291,8 @@ fn junction<R: Rng>(rng: &mut R, legs: usize, signal: bool) -> Layout {
                 let mut r = route_from(&map, &[li.incoming[ki], c, lj.outgoing[kj]], i, maneuver);
                 r.stop_at = Some(from.length());
                 r.signal_lane = signal.then_some(c);
-                r.stop_sign = !signal && legs == 3 && i == 1;
-                r.major = !(legs == 3 && i == 1);
+                r.stop_sign = stop_leg(i);
+                r.major = !stop_leg(i);
                 r.exit_leg = Some(j);
                 routes.push(r);
             }
@@ -300,15 +306,16 @@ fn junction<R: Rng>(rng: &mut R, legs: usize, signal: bool) -> Layout {
                 r.bike = true;
                 r.stop_at = Some(map.get(bi).path.length());
                 r.signal_lane = None;
-                r.stop_sign = !signal && legs == 3 && i == 1;
+                r.stop_sign = stop_leg(i);
                 routes.push(r);
             }
         }
     }
-    if legs == 3 {
-        let lanes = legs_v[1].incoming.clone();
-        let at = edge_point(&legs_v[1], w, bike, radius + 1.0, true);
-        map.stop_sign(at, lanes);
+    for (i, leg) in legs_v.iter().enumerate() {
+        if stop_leg(i) {
+            let at = edge_point(leg, w, bike, radius + 1.0, true);
+            map.stop_sign(at, leg.incoming.clone());
+        }
     }
     // A speed bump on one outgoing leg.
     if rng.random_bool(0.5) {
@@ -346,7 +353,14 @@ fn junction<R: Rng>(rng: &mut R, legs: usize, signal: bool) -> Layout {
         }
     }
     let signal_cycle = signal.then(|| (rng.random_range(14.0..24.0), rng.random_range(0.0..40.0)));
-    Layout { kind: if signal { MapKind::Signal4 } else { MapKind::StopT }, map, routes, walks, parking, signal_cycle }
+    let kind = if signal {
+        MapKind::Signal4
+    } else if all_way {
+        MapKind::AllWay4
+    } else {
+        MapKind::StopT
+    };
+    Layout { kind, map, routes, walks, parking, signal_cycle }
 }
 
 /// A point on the road edge of leg `l` at `radius` from the centre: on its
@@ -567,6 +581,7 @@ fn multilane<R: Rng>(rng: &mut R) -> Layout {
 pub fn build<R: Rng>(rng: &mut R, kind: MapKind) -> Layout {
     match kind {
         MapKind::Signal4 => junction(rng, 4, true),
+        MapKind::AllWay4 => junction(rng, 4, false),
         MapKind::StopT => junction(rng, 3, false),
         MapKind::Merge => merge(rng),
         MapKind::Midblock => midblock(rng),

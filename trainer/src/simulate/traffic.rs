@@ -135,6 +135,9 @@ pub struct GapAcceptance {
     pub aggressiveness: f64,
     pub noise: f64,
     pub hesitation_probability: f64,
+    /// All-way stop: whoever is released from their stop sign first goes
+    /// first, except for an occasional courtesy.
+    pub all_way: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -264,7 +267,35 @@ impl World {
                 continue;
             }
             let ((di, ti), (dj, tj)) = (self.eta(i, conf.zones[0]), self.eta(j, conf.zones[1]));
-            let first = if let Some(g) = conf.pair.clone() {
+            let released =
+                |k: usize| !matches!(self.agents[k].stop_line, Some(StopLine::StopSign { released: false, .. }));
+            let first = if let Some(g) = conf.pair.clone().filter(|g| g.all_way) {
+                let (ri, rj) = (released(i), released(j));
+                if !ri && !rj {
+                    continue;
+                }
+                let mut first = if ri && !rj {
+                    0
+                } else if rj && !ri {
+                    1
+                } else if ti <= tj {
+                    0
+                } else {
+                    1
+                };
+                let courtesy = rng.random_bool(0.15);
+                if courtesy {
+                    first = 1 - first;
+                }
+                self.decision = PairDecision {
+                    first: Some(conf.agents[first]),
+                    gap_s: tj - ti,
+                    hesitated: courtesy,
+                    step: Some(t),
+                };
+                let _ = g;
+                first
+            } else if let Some(g) = conf.pair.clone() {
                 let (y, o) = if g.yielder == i { (0, 1) } else { (1, 0) };
                 let (dy, ty, dov, tov) = if y == 0 { (di, ti, dj, tj) } else { (dj, tj, di, ti) };
                 let ya = &self.agents[conf.agents[y]];
