@@ -11,8 +11,10 @@
 //! [`scene::Scene`] -> images ([`raster`]) -> the network ([`runtime`]).
 
 pub mod anchors;
+pub mod contract;
 pub mod features;
 pub mod fixture;
+pub mod onnx;
 pub mod proto;
 pub mod raster;
 pub mod runtime;

@@ -1,0 +1,208 @@
+//! The model contract: what an exported AIR or AIR² model promises about its
+//! inputs and outputs, and every constant it was trained with, as JSON in the
+//! ONNX file's metadata (key [`METADATA_KEY`]).
+//!
+//! Train/serve skew is the classic bug of this field, so nothing the server
+//! needs to feed or read a model is configured on the server: raster
+//! geometry and colours, the feature layout and the anchors come from here.
+//! [`ModelMetadata::check`] refuses what this build cannot honour (another
+//! contract version, another feature layout, wrong shapes), and the server
+//! refuses to start with such a model.
+
+use serde::{Deserialize, Serialize};
+
+use crate::anchors::{AnchorSet, K};
+use crate::features::FeatureLayout;
+use crate::raster::{RasterConfig, RasterError};
+use crate::scene::{FUTURE_STEPS, HISTORY_STEPS};
+use crate::spline::NUM_CONTROL_POINTS;
+
+/// Bumped on any change to the tensors or their meaning.
+pub const CONTRACT_VERSION: u32 = 1;
+/// The ONNX `metadata_props` key holding the JSON metadata.
+pub const METADATA_KEY: &str = "air2.metadata";
+
+/// Input and output tensor names (fixed by the contract version).
+pub mod io {
+    /// float32 [N, 3, H, W]: the raster, CHW in [0, 1].
+    pub const IMAGE: &str = "image";
+    /// float32 [N, F]: `features::agent_features` of the image's agent.
+    pub const FEATURES: &str = "features";
+    /// float32 [N, 3]: one-hot agent type (vehicle, pedestrian, cyclist)
+    /// selecting the expert head.
+    pub const AGENT_TYPE: &str = "agent_type";
+    /// float32 [N, K]: anchor logits (unmasked; padded anchors are masked
+    /// with the metadata's anchor counts by the caller).
+    pub const LOGITS: &str = "logits";
+    /// float32 [N, K, 2, 8]: B-spline control points (x then y) of each
+    /// anchor's residual, agent frame, metres.
+    pub const CONTROLS: &str = "controls";
+    /// AIR² only. float32 [N, 4]: one-hot pair kind selecting the joint head.
+    pub const PAIR_KIND: &str = "pair_kind";
+    /// AIR² only. float32 [N, K, K]: joint logits, row = own anchor.
+    pub const JOINT_LOGITS: &str = "joint_logits";
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// Marginal model.
+    Air,
+    /// Joint model.
+    Air2,
+}
+
+/// How AIR²'s input image shows the partner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RasterMode {
+    Green,
+    Rerasterized,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelMetadata {
+    pub contract_version: u32,
+    pub kind: ModelKind,
+    pub name: String,
+    pub version: String,
+    pub raster: RasterConfig,
+    /// AIR² only.
+    pub raster_mode: Option<RasterMode>,
+    pub features: FeatureLayout,
+    pub anchors: AnchorSet,
+    /// Anchors per head (padded), future steps, control points per axis.
+    pub num_anchors: usize,
+    pub future_steps: usize,
+    pub control_points: usize,
+    /// Free-form provenance (data, seeds, commands, wall time).
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ContractError {
+    #[error("model metadata: no `{METADATA_KEY}` entry (not an air2 model?)")]
+    Missing,
+    #[error("model metadata is not valid JSON for this contract: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("model contract version {got}, this build speaks {CONTRACT_VERSION}")]
+    Version { got: u32 },
+    #[error("model metadata: {0}")]
+    Mismatch(String),
+    #[error("model metadata: {0}")]
+    Raster(#[from] RasterError),
+}
+
+impl ModelMetadata {
+    /// Metadata for a model trained now, with this build's constants.
+    pub fn new(kind: ModelKind, name: &str, version: &str, raster: RasterConfig, anchors: AnchorSet) -> Self {
+        Self {
+            contract_version: CONTRACT_VERSION,
+            kind,
+            name: name.into(),
+            version: version.into(),
+            raster,
+            raster_mode: None,
+            features: FeatureLayout::current(),
+            anchors,
+            num_anchors: K,
+            future_steps: FUTURE_STEPS,
+            control_points: NUM_CONTROL_POINTS,
+            training: serde_json::Value::Null,
+        }
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("metadata serializes")
+    }
+
+    /// Parses and checks the metadata of a model file.
+    pub fn from_json(json: Option<&str>) -> Result<Self, ContractError> {
+        let m: ModelMetadata = serde_json::from_str(json.ok_or(ContractError::Missing)?)?;
+        m.check()?;
+        Ok(m)
+    }
+
+    /// Refuses what this build cannot feed or decode.
+    pub fn check(&self) -> Result<(), ContractError> {
+        if self.contract_version != CONTRACT_VERSION {
+            return Err(ContractError::Version { got: self.contract_version });
+        }
+        let mismatch = |what: String| Err(ContractError::Mismatch(what));
+        self.raster.validate()?;
+        if self.raster.history_frames != HISTORY_STEPS {
+            return mismatch(format!(
+                "raster.history_frames {} (this build draws {HISTORY_STEPS})",
+                self.raster.history_frames
+            ));
+        }
+        if self.features != FeatureLayout::current() {
+            return mismatch("feature layout differs from this build's".into());
+        }
+        if (self.num_anchors, self.future_steps, self.control_points) != (K, FUTURE_STEPS, NUM_CONTROL_POINTS) {
+            return mismatch(format!(
+                "shapes K={} steps={} controls={} (this build: {K}, {FUTURE_STEPS}, {NUM_CONTROL_POINTS})",
+                self.num_anchors, self.future_steps, self.control_points
+            ));
+        }
+        for t in crate::scene::AgentType::PREDICTED {
+            let a = self.anchors.get(t).expect("predicted types have anchors");
+            if a.count() == 0 {
+                return mismatch(format!("no anchors for {}", t.name()));
+            }
+        }
+        match (self.kind, self.raster_mode) {
+            (ModelKind::Air2, None) => mismatch("an AIR² model must say its raster_mode".into()),
+            (ModelKind::Air, Some(_)) => mismatch("an AIR model has no raster_mode".into()),
+            _ => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::anchors::TypeAnchors;
+    use crate::scene::FUTURE_STEPS;
+
+    fn anchors() -> AnchorSet {
+        let straight: Vec<[[f32; 2]; FUTURE_STEPS]> =
+            (1..=3).map(|v| std::array::from_fn(|t| [v as f32 * 0.1 * (t + 1) as f32, 0.0])).collect();
+        let head = TypeAnchors::new(straight).unwrap();
+        AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head }
+    }
+
+    #[test]
+    fn metadata_round_trips_and_passes_its_own_check() {
+        let mut m = ModelMetadata::new(ModelKind::Air2, "t", "1", RasterConfig::default(), anchors());
+        m.raster_mode = Some(RasterMode::Rerasterized);
+        let back = ModelMetadata::from_json(Some(&m.to_json())).unwrap();
+        assert_eq!(back, m);
+    }
+
+    #[test]
+    fn what_this_build_cannot_honour_is_refused() {
+        let ok = ModelMetadata::new(ModelKind::Air, "t", "1", RasterConfig::default(), anchors());
+        assert!(matches!(ModelMetadata::from_json(None), Err(ContractError::Missing)));
+        assert!(matches!(ModelMetadata::from_json(Some("{")), Err(ContractError::Json(_))));
+        let refused = |m: ModelMetadata| ModelMetadata::from_json(Some(&m.to_json())).unwrap_err().to_string();
+        assert!(refused(ModelMetadata { contract_version: 99, ..ok.clone() }).contains("version 99"));
+        let mut bad_layout = ok.clone();
+        bad_layout.features.past_steps += 1;
+        assert!(refused(bad_layout).contains("feature layout"));
+        assert!(refused(ModelMetadata { num_anchors: 16, ..ok.clone() }).contains("K=16"));
+        assert!(refused(ModelMetadata { kind: ModelKind::Air2, ..ok.clone() }).contains("raster_mode"));
+        let raster = RasterConfig { history_frames: 5, ..RasterConfig::default() };
+        assert!(refused(ModelMetadata { raster, ..ok.clone() }).contains("history_frames"));
+        let raster = RasterConfig { pixels_per_metre: -1.0, ..RasterConfig::default() };
+        assert!(refused(ModelMetadata { raster, ..ok.clone() }).contains("pixels_per_metre"));
+        let mut no_peds = ok.clone();
+        no_peds.anchors.pedestrian = TypeAnchors::new(vec![]).unwrap();
+        assert!(refused(no_peds).contains("no anchors for pedestrian"));
+        let mut extra: serde_json::Value = serde_json::from_str(&ok.to_json()).unwrap();
+        extra["surprise"] = 1.into();
+        assert!(ModelMetadata::from_json(Some(&extra.to_string())).is_err(), "unknown keys are refused");
+    }
+}
