@@ -22,25 +22,34 @@ pub const CONTRACT_VERSION: u32 = 1;
 /// The ONNX `metadata_props` key holding the JSON metadata.
 pub const METADATA_KEY: &str = "air2.metadata";
 
-/// Input and output tensor names (fixed by the contract version).
+/// Input and output tensor names and layouts (fixed by the contract
+/// version). N is the dynamic batch axis; K = [`K`]; types are one-hot in
+/// the order vehicle, pedestrian, cyclist.
 pub mod io {
     /// float32 [N, 3, H, W]: the raster, CHW in [0, 1].
     pub const IMAGE: &str = "image";
     /// float32 [N, F]: `features::agent_features` of the image's agent.
     pub const FEATURES: &str = "features";
-    /// float32 [N, 3]: one-hot agent type (vehicle, pedestrian, cyclist)
-    /// selecting the expert head.
+    /// float32 [N, 3]: one-hot type of the image's agent; selects the expert
+    /// head, its anchors and its anchor mask.
     pub const AGENT_TYPE: &str = "agent_type";
-    /// float32 [N, K]: anchor logits (unmasked; padded anchors are masked
-    /// with the metadata's anchor counts by the caller).
+    /// float32 [N, K]: anchor logits; the padded anchors of the agent's type
+    /// are -1e9, so a softmax gives them zero.
     pub const LOGITS: &str = "logits";
-    /// float32 [N, K, 2, 8]: B-spline control points (x then y) of each
-    /// anchor's residual, agent frame, metres.
-    pub const CONTROLS: &str = "controls";
-    /// AIR² only. float32 [N, 4]: one-hot pair kind selecting the joint head.
+    /// float32 [N, K, 80, 2]: each anchor's future (anchor + B-spline
+    /// residual), agent frame, metres, t = 0.1 … 8.0 s.
+    pub const TRAJECTORIES: &str = "trajectories";
+    /// AIR² only. float32 [N, 3]: one-hot type of the partner (masks columns).
+    pub const PARTNER_TYPE: &str = "partner_type";
+    /// AIR² only. float32 [N, 4]: one-hot pair kind (vehicle–vehicle, with
+    /// the SDC, vehicle–pedestrian, other) selecting the joint head.
     pub const PAIR_KIND: &str = "pair_kind";
-    /// AIR² only. float32 [N, K, K]: joint logits, row = own anchor.
+    /// AIR² only. float32 [N, K, K]: joint logits from this agent's point of
+    /// view (row = own anchor, column = partner's); padded rows and columns
+    /// are -1e9.
     pub const JOINT_LOGITS: &str = "joint_logits";
+    /// Value of masked logits.
+    pub const MASKED: f32 = -1e9;
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

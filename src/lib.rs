@@ -14,6 +14,7 @@ pub mod anchors;
 pub mod contract;
 pub mod features;
 pub mod fixture;
+pub mod frame;
 pub mod onnx;
 pub mod proto;
 pub mod raster;
