@@ -275,9 +275,21 @@ impl Raster {
         let (r, rest) = out.split_at_mut(n);
         let (g, b) = rest.split_at_mut(n);
         for (i, px) in self.pixmap.data().chunks_exact(4).enumerate() {
-            r[i] = f32::from(px[0]) * (1.0 / 255.0);
-            g[i] = f32::from(px[1]) * (1.0 / 255.0);
-            b[i] = f32::from(px[2]) * (1.0 / 255.0);
+            r[i] = unit(px[0]);
+            g[i] = unit(px[1]);
+            b[i] = unit(px[2]);
+        }
+    }
+
+    /// The same layout as [`Raster::write_chw`] in bytes, for compact
+    /// training shards; [`unit`] turns each byte into the network's value.
+    pub fn write_chw_u8(&self, out: &mut [u8]) {
+        let n = (self.width() * self.height()) as usize;
+        assert_eq!(out.len(), 3 * n, "CHW buffer size");
+        for (i, px) in self.pixmap.data().chunks_exact(4).enumerate() {
+            out[i] = px[0];
+            out[n + i] = px[1];
+            out[2 * n + i] = px[2];
         }
     }
 
@@ -291,6 +303,13 @@ impl Raster {
     pub fn to_png(&self) -> Vec<u8> {
         self.pixmap.encode_png().expect("encoding an in-memory pixmap cannot fail")
     }
+}
+
+/// A stored byte as the network's input value, in [0, 1]: the one
+/// conversion training (from shards) and serving (from rasters) share.
+#[inline]
+pub fn unit(v: u8) -> f32 {
+    f32::from(v) * (1.0 / 255.0)
 }
 
 /// Draws scenes into images with one fixed configuration.

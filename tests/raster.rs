@@ -195,6 +195,9 @@ fn chw_buffer_is_planar_rgb_in_unit_range() {
         }
     }
     assert!(chw.iter().all(|v| (0.0..=1.0).contains(v)));
+    let mut bytes = vec![0u8; 3 * w * h];
+    img.write_chw_u8(&mut bytes);
+    assert!(bytes.iter().zip(&chw).all(|(&b, &f)| air2::raster::unit(b) == f), "u8 shards decode to the same tensor");
 }
 
 #[test]

@@ -3,6 +3,8 @@
 //! server sees. Training and export land with the trainer issue; today it
 //! can inspect scenario files.
 
+mod anchors_cmd;
+mod examples;
 mod simulate;
 
 use std::collections::BTreeMap;
@@ -32,6 +34,39 @@ enum Command {
     },
     /// Generate interactive scenarios in the WOMD TFRecord format.
     Simulate(SimulateArgs),
+    /// Rasterize training examples from WOMD-format files into a shard.
+    Examples {
+        /// TFRecord files of WOMD `Scenario`s.
+        #[arg(long, num_args = 1.., required = true)]
+        scenarios: Vec<PathBuf>,
+        /// Output shard folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// marginal (tracks_to_predict, base raster) or interaction-green
+        /// (objects_of_interest, partner drawn green).
+        #[arg(long, value_enum, default_value = "marginal")]
+        kind: ExampleKind,
+    },
+    /// Fit the anchors (masked K-Means per type) on marginal shards.
+    Anchors {
+        /// Marginal shard folders (from `examples`).
+        #[arg(long, num_args = 1.., required = true)]
+        shards: Vec<PathBuf>,
+        /// Output JSON (an `AnchorSet`, as in model metadata).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write vehicle.png, pedestrian.png and cyclist.png here.
+        #[arg(long)]
+        png: Option<PathBuf>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ExampleKind {
+    Marginal,
+    InteractionGreen,
 }
 
 #[derive(clap::Args)]
@@ -61,6 +96,39 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Inspect { scenarios } => inspect(&scenarios),
         Command::Simulate(args) => simulate(&args),
+        Command::Anchors { shards, out, png, seed } => {
+            let (set, sizes) = anchors_cmd::fit(&shards, seed)?;
+            std::fs::write(&out, serde_json::to_string(&set)?).with_context(|| format!("writing {}", out.display()))?;
+            for (t, s) in &sizes {
+                println!("{}: {} anchors, cluster sizes {:?}", t.name(), s.len(), s);
+            }
+            if let Some(dir) = png {
+                std::fs::create_dir_all(&dir)?;
+                for t in air2::scene::AgentType::PREDICTED {
+                    anchors_cmd::picture(set.get(t).unwrap(), &dir.join(format!("{}.png", t.name())))?;
+                }
+            }
+            Ok(())
+        }
+        Command::Examples { scenarios, out, kind } => {
+            let kind = match kind {
+                ExampleKind::Marginal => examples::ShardKind::Marginal,
+                ExampleKind::InteractionGreen => examples::ShardKind::InteractionGreen,
+            };
+            let started = Instant::now();
+            let meta = examples::write_shard(&scenarios, &out, kind, air2::raster::RasterConfig::default())?;
+            tracing::info!(
+                rows = meta.rows,
+                vehicle = meta.rows_per_type[0],
+                pedestrian = meta.rows_per_type[1],
+                cyclist = meta.rows_per_type[2],
+                dropped_corrupt = meta.dropped_corrupt,
+                seconds = started.elapsed().as_secs_f64(),
+                out = %out.display(),
+                "examples written"
+            );
+            Ok(())
+        }
     }
 }
 

@@ -1,0 +1,277 @@
+//! `air2-train examples`: training examples from WOMD-format files, written
+//! as compact, memory-mappable shards.
+//!
+//! Every example is what the served network sees for one agent, made by the
+//! root library's code (scene conversion, rasterizer, features, agent frame),
+//! plus the ground truth the losses need. A shard is a folder of flat
+//! little-endian arrays, one row per example, and a `meta.json` that says
+//! how many rows there are and with which raster config and feature layout
+//! they were made (a trainer refuses shards made with other constants).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use serde::{Deserialize, Serialize};
+
+use air2::anchors::{MaskedTrajectory, is_corrupt};
+use air2::features::{FEATURE_LEN, FeatureLayout, agent_features};
+use air2::frame::{future_in_agent_frame, pair_kind};
+use air2::raster::{RasterConfig, Rasterizer};
+use air2::scene::{AgentType, FUTURE_STEPS, Limits, Scene};
+use air2::tfrecord::RecordReader;
+
+/// Which examples a shard holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShardKind {
+    /// One agent of `tracks_to_predict`, base raster.
+    Marginal,
+    /// Both agents of `objects_of_interest`, rows 2i and 2i+1, partner green.
+    InteractionGreen,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ShardMeta {
+    pub kind: ShardKind,
+    pub rows: usize,
+    pub raster: RasterConfig,
+    pub features: FeatureLayout,
+    /// Per predicted type (vehicle, pedestrian, cyclist): rows.
+    pub rows_per_type: [usize; 3],
+    pub dropped_corrupt: usize,
+    pub sources: Vec<String>,
+}
+
+/// One example, before it is written.
+pub struct Example {
+    pub image: Vec<u8>,
+    pub features: [f32; FEATURE_LEN],
+    pub agent_type: u8,
+    pub future: [[f32; 2]; FUTURE_STEPS],
+    pub valid: [bool; FUTURE_STEPS],
+    /// Interaction rows: partner type and pair kind; 255 otherwise.
+    pub partner_type: u8,
+    pub pair_kind: u8,
+}
+
+fn type_index(t: AgentType) -> Option<u8> {
+    AgentType::PREDICTED.iter().position(|&p| p == t).map(|i| i as u8)
+}
+
+fn example(r: &Rasterizer, scene: &Scene, agent: usize, partner: Option<usize>) -> anyhow::Result<Option<Example>> {
+    let Some(agent_type) = type_index(scene.agents[agent].agent_type) else { return Ok(None) };
+    let (future, valid) = future_in_agent_frame(scene, agent);
+    if !valid.iter().any(|&v| v) {
+        return Ok(None);
+    }
+    let image = r.render(scene, agent, partner)?;
+    let mut bytes = vec![0u8; r.config().chw_len()];
+    image.write_chw_u8(&mut bytes);
+    let f = agent_features(scene, agent)?;
+    let mut features = [0f32; FEATURE_LEN];
+    features.copy_from_slice(f.as_slice());
+    let (partner_type, kind) = match partner {
+        Some(p) => (type_index(scene.agents[p].agent_type).unwrap_or(255), pair_kind(scene, agent, p) as u8),
+        None => (255, 255),
+    };
+    Ok(Some(Example { image: bytes, features, agent_type, future, valid, partner_type, pair_kind: kind }))
+}
+
+/// Examples of one scene, and how many trajectories were dropped as corrupt.
+pub fn scene_examples(r: &Rasterizer, scene: &Scene, kind: ShardKind) -> anyhow::Result<(Vec<Example>, usize)> {
+    let corrupt = |a: usize| {
+        let (points, valid) = future_in_agent_frame(scene, a);
+        is_corrupt(&MaskedTrajectory { points, valid })
+    };
+    let mut out = Vec::new();
+    let mut dropped = 0;
+    match kind {
+        ShardKind::Marginal => {
+            for &id in &scene.tracks_to_predict {
+                let Some(a) = scene.agent_index(id) else { continue };
+                if !scene.current_state(a).valid {
+                    continue;
+                }
+                if corrupt(a) {
+                    dropped += 1;
+                    continue;
+                }
+                out.extend(example(r, scene, a, None)?);
+            }
+        }
+        ShardKind::InteractionGreen => {
+            let Ok([a, b]) = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest") else {
+                return Ok((out, 0));
+            };
+            if corrupt(a) || corrupt(b) {
+                return Ok((out, 1));
+            }
+            if let (Some(ea), Some(eb)) = (example(r, scene, a, Some(b))?, example(r, scene, b, Some(a))?) {
+                out.push(ea);
+                out.push(eb);
+            }
+        }
+    }
+    Ok((out, dropped))
+}
+
+/// The arrays of a shard, by file name and bytes per row.
+pub fn columns(raster: &RasterConfig) -> [(&'static str, usize); 7] {
+    [
+        ("images.u8", raster.chw_len()),
+        ("features.f32", 4 * FEATURE_LEN),
+        ("agent_type.u8", 1),
+        ("future.f32", 4 * 2 * FUTURE_STEPS),
+        ("valid.u8", FUTURE_STEPS),
+        ("partner_type.u8", 1),
+        ("pair_kind.u8", 1),
+    ]
+}
+
+/// Reads `inputs` (in parallel over files; order fixed by file order) and
+/// writes one shard folder.
+pub fn write_shard(inputs: &[PathBuf], out: &Path, kind: ShardKind, raster: RasterConfig) -> anyhow::Result<ShardMeta> {
+    use rayon::prelude::*;
+    let r = Rasterizer::new(raster.clone())?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut files: Vec<BufWriter<File>> = columns(&raster)
+        .iter()
+        .map(|(name, _)| File::create(out.join(name)).map(BufWriter::new))
+        .collect::<Result<_, _>>()?;
+    let bar = indicatif::ProgressBar::new(inputs.len() as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} files  {per_sec}  ETA {eta}  {msg}").unwrap(),
+    );
+    let mut meta = ShardMeta {
+        kind,
+        rows: 0,
+        raster: raster.clone(),
+        features: FeatureLayout::current(),
+        rows_per_type: [0; 3],
+        dropped_corrupt: 0,
+        sources: inputs.iter().map(|p| p.display().to_string()).collect(),
+    };
+    // Files in chunks of 2 x cores: parallel reading and drawing, sequential
+    // writing in file order, bounded memory.
+    let chunk = 2 * rayon::current_num_threads();
+    for group in inputs.chunks(chunk) {
+        let results: Vec<anyhow::Result<(Vec<Example>, usize)>> = group
+            .par_iter()
+            .map(|path| {
+                let mut all = Vec::new();
+                let mut dropped = 0;
+                for (i, record) in RecordReader::open(path)?.enumerate() {
+                    let record = record?;
+                    let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")
+                        .with_context(|| format!("{} record {i}", path.display()))?;
+                    let (ex, d) = scene_examples(&r, &scene, kind)?;
+                    all.extend(ex);
+                    dropped += d;
+                }
+                Ok((all, dropped))
+            })
+            .collect();
+        for res in results {
+            let (examples, dropped) = res?;
+            meta.dropped_corrupt += dropped;
+            for e in examples {
+                files[0].write_all(&e.image)?;
+                files[1].write_all(&e.features.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())?;
+                files[2].write_all(&[e.agent_type])?;
+                files[3].write_all(&e.future.iter().flatten().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())?;
+                files[4].write_all(&e.valid.map(u8::from))?;
+                files[5].write_all(&[e.partner_type])?;
+                files[6].write_all(&[e.pair_kind])?;
+                meta.rows += 1;
+                meta.rows_per_type[e.agent_type as usize] += 1;
+            }
+            bar.inc(1);
+            bar.set_message(format!("{} examples", meta.rows));
+        }
+    }
+    for f in files.iter_mut() {
+        f.flush()?;
+    }
+    bar.finish_and_clear();
+    std::fs::write(out.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
+    Ok(meta)
+}
+
+/// A shard opened for reading, its arrays memory-mapped.
+// Images, features and pair columns are read by the training loop, which is
+// not in yet; `anchors` reads the futures.
+#[allow(dead_code)]
+pub struct Shard {
+    pub meta: ShardMeta,
+    maps: Vec<memmap2::Mmap>,
+}
+
+#[allow(dead_code)]
+impl Shard {
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+        let meta: ShardMeta = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}/meta.json", dir.display()))?,
+        )?;
+        if meta.features != FeatureLayout::current() {
+            bail!("{}: made with another feature layout", dir.display());
+        }
+        let mut maps = Vec::new();
+        for (name, row) in columns(&meta.raster) {
+            let f = File::open(dir.join(name)).with_context(|| format!("{}/{name}", dir.display()))?;
+            // SAFETY: shards are written once and only read afterwards; a
+            // concurrent writer would be a misuse we cannot guard against.
+            let map = unsafe { memmap2::Mmap::map(&f)? };
+            if map.len() != row * meta.rows {
+                bail!("{}/{name}: {} bytes, expected {} rows of {row}", dir.display(), map.len(), meta.rows);
+            }
+            maps.push(map);
+        }
+        Ok(Self { meta, maps })
+    }
+
+    fn row(&self, column: usize, i: usize) -> &[u8] {
+        let size = columns(&self.meta.raster)[column].1;
+        &self.maps[column][i * size..(i + 1) * size]
+    }
+
+    pub fn image(&self, i: usize) -> &[u8] {
+        self.row(0, i)
+    }
+
+    pub fn features(&self, i: usize) -> Vec<f32> {
+        self.row(1, i).chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+    }
+
+    pub fn agent_type(&self, i: usize) -> usize {
+        self.row(2, i)[0] as usize
+    }
+
+    pub fn future(&self, i: usize) -> Vec<f32> {
+        self.row(3, i).chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+    }
+
+    pub fn valid(&self, i: usize) -> Vec<bool> {
+        self.row(4, i).iter().map(|&v| v != 0).collect()
+    }
+
+    pub fn partner_type(&self, i: usize) -> Option<usize> {
+        let v = self.row(5, i)[0];
+        (v != 255).then_some(v as usize)
+    }
+
+    pub fn pair_kind(&self, i: usize) -> Option<usize> {
+        let v = self.row(6, i)[0];
+        (v != 255).then_some(v as usize)
+    }
+
+    /// Ground-truth trajectory of row `i` as anchors take it.
+    pub fn trajectory(&self, i: usize) -> MaskedTrajectory {
+        let f = self.future(i);
+        let v = self.valid(i);
+        MaskedTrajectory {
+            points: std::array::from_fn(|t| [f[2 * t], f[2 * t + 1]]),
+            valid: std::array::from_fn(|t| v[t]),
+        }
+    }
+}
