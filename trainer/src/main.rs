@@ -5,7 +5,10 @@
 
 mod anchors_cmd;
 mod examples;
+mod model;
+mod plot;
 mod simulate;
+mod train;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -46,6 +49,22 @@ enum Command {
         /// (objects_of_interest, partner drawn green).
         #[arg(long, value_enum, default_value = "marginal")]
         kind: ExampleKind,
+    },
+    /// Train the AIR (marginal) network; writes RUN/air.onnx at the end.
+    TrainAir {
+        /// TOML config (see README); saved into the run folder.
+        #[arg(long)]
+        config: PathBuf,
+        /// Continue from the run folder's checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Export a run folder's checkpoint as ONNX.
+    Export {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Fit the anchors (masked K-Means per type) on marginal shards.
     Anchors {
@@ -96,6 +115,16 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Inspect { scenarios } => inspect(&scenarios),
         Command::Simulate(args) => simulate(&args),
+        Command::TrainAir { config, resume } => {
+            let cfg: train::TrainConfig = toml::from_str(
+                &std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?,
+            )
+            .with_context(|| format!("{}", config.display()))?;
+            let model = train::train_air(&cfg, resume)?;
+            println!("{}", model.display());
+            Ok(())
+        }
+        Command::Export { run, out } => train::export_run(&run, &out),
         Command::Anchors { shards, out, png, seed } => {
             let (set, sizes) = anchors_cmd::fit(&shards, seed)?;
             std::fs::write(&out, serde_json::to_string(&set)?).with_context(|| format!("writing {}", out.display()))?;

@@ -1,0 +1,425 @@
+//! The AIR network (DESIGN §6) in burn, and its export to ONNX.
+//!
+//! Image -> CNN backbone -> global average pooling -> shared FFN (300, ReLU)
+//! -> one expert head per agent type: Linear(shared) + FFN(past-state
+//! features) -> K logits and K x 2 x 8 B-spline control points. The head is
+//! selected by the one-hot agent type, so one graph serves every type; the
+//! type's padded anchors are masked in the logits, and each anchor's
+//! trajectory is the anchor plus the decoded spline residual. All of that is
+//! in the graph (burn and ONNX alike), so the server only reads
+//! `logits` and `trajectories` (see `air2::contract::io`).
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use air2::anchors::{AnchorSet, K};
+use air2::contract::io;
+use air2::features::FEATURE_LEN;
+use air2::onnx::{Dim, GraphBuilder};
+use air2::scene::{AgentType, FUTURE_STEPS};
+use air2::spline::{BASIS, NUM_CONTROL_POINTS};
+
+/// Channels of the `small` backbone's 3x3 stride-2 convolutions.
+pub const SMALL_CHANNELS: [usize; 5] = [16, 32, 64, 96, 128];
+/// Width of the shared FFN (the paper's 300).
+pub const SHARED: usize = 300;
+/// Width of each expert head.
+pub const HEAD: usize = 128;
+/// Values per anchor of the regression output: 2 axes x 8 control points.
+pub const CONTROLS: usize = 2 * NUM_CONTROL_POINTS;
+
+#[derive(Module, Debug)]
+pub struct Backbone {
+    convs: Vec<Conv2d>,
+}
+
+impl Backbone {
+    pub fn small(device: &Device) -> Self {
+        let mut convs = Vec::new();
+        let mut cin = 3;
+        for &c in &SMALL_CHANNELS {
+            convs.push(
+                Conv2dConfig::new([cin, c], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .init(device),
+            );
+            cin = c;
+        }
+        Self { convs }
+    }
+
+    pub fn out_channels(&self) -> usize {
+        SMALL_CHANNELS[SMALL_CHANNELS.len() - 1]
+    }
+
+    /// [N, 3, H, W] -> pooled [N, C].
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let mut x = x;
+        for c in &self.convs {
+            x = relu(c.forward(x));
+        }
+        let [n, c, _, _] = x.dims();
+        x.mean_dims(&[2, 3]).reshape([n, c])
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct ExpertHead {
+    image: Linear,
+    past1: Linear,
+    past2: Linear,
+    logits: Linear,
+    controls: Linear,
+}
+
+impl ExpertHead {
+    fn new(device: &Device) -> Self {
+        Self {
+            image: LinearConfig::new(SHARED, HEAD).init(device),
+            past1: LinearConfig::new(FEATURE_LEN, HEAD).init(device),
+            past2: LinearConfig::new(HEAD, HEAD).init(device),
+            logits: LinearConfig::new(HEAD, K).init(device),
+            controls: LinearConfig::new(HEAD, K * CONTROLS).init(device),
+        }
+    }
+
+    fn forward(&self, shared: Tensor<2>, features: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let past = self.past2.forward(relu(self.past1.forward(features)));
+        let h = relu(self.image.forward(shared) + past);
+        (self.logits.forward(h.clone()), self.controls.forward(h))
+    }
+}
+
+/// Constants of the graph: per-type anchors and masks, the spline basis.
+#[derive(Clone, Debug)]
+pub struct Constants {
+    /// [3, K * 80 * 2] anchors, types in head order.
+    pub anchors: Vec<f32>,
+    /// [3, K]: 0 for real anchors, `io::MASKED` for padded ones.
+    pub mask: Vec<f32>,
+}
+
+impl Constants {
+    pub fn new(set: &AnchorSet) -> Self {
+        let mut anchors = Vec::with_capacity(3 * K * FUTURE_STEPS * 2);
+        let mut mask = Vec::with_capacity(3 * K);
+        for t in AgentType::PREDICTED {
+            let head = set.get(t).expect("predicted types have heads");
+            anchors.extend(head.to_flat());
+            mask.extend(head.slot_mask().map(|real| if real { 0.0 } else { io::MASKED }));
+        }
+        Self { anchors, mask }
+    }
+
+    /// The spline basis transposed: [8, 80], so that controls @ basis_t
+    /// decodes [.., 8] into [.., 80].
+    pub fn basis_t() -> Vec<f32> {
+        let mut b = vec![0f32; NUM_CONTROL_POINTS * FUTURE_STEPS];
+        for (i, row) in BASIS.iter().enumerate() {
+            for (k, w) in row.iter().enumerate() {
+                b[k * FUTURE_STEPS + i] = *w;
+            }
+        }
+        b
+    }
+}
+
+/// What the network gives for a batch.
+#[allow(dead_code)] // `shared` and `pooled` feed AIR²'s joint head
+pub struct AirOutput {
+    /// [N, K], padded anchors masked.
+    pub logits: Tensor<2>,
+    /// [N, K, 80, 2], agent frame.
+    pub trajectories: Tensor<4>,
+    /// [N, SHARED]: the shared features (AIR²'s joint head builds on them).
+    pub shared: Tensor<2>,
+    /// [N, C]: the pooled image embedding.
+    pub pooled: Tensor<2>,
+}
+
+#[derive(Module, Debug)]
+pub struct AirNet {
+    backbone: Backbone,
+    shared: Linear,
+    heads: Vec<ExpertHead>,
+}
+
+/// Sum over types of `onehot[:, t] * outs[t]`: the head selection, written
+/// the same way in burn and in ONNX.
+fn select<const D: usize>(onehot: &Tensor<2>, outs: Vec<Tensor<D>>) -> Tensor<D> {
+    let n = onehot.dims()[0];
+    let mut acc: Option<Tensor<D>> = None;
+    for (t, o) in outs.into_iter().enumerate() {
+        let mut shape = [1usize; D];
+        shape[0] = n;
+        let w: Tensor<D> = onehot.clone().narrow(1, t, 1).reshape(shape);
+        let term = o * w;
+        acc = Some(match acc {
+            None => term,
+            Some(a) => a + term,
+        });
+    }
+    acc.expect("three heads")
+}
+
+impl AirNet {
+    pub fn small(device: &Device) -> Self {
+        let backbone = Backbone::small(device);
+        let shared = LinearConfig::new(backbone.out_channels(), SHARED).init(device);
+        Self { backbone, shared, heads: (0..3).map(|_| ExpertHead::new(device)).collect() }
+    }
+
+    /// image [N, 3, H, W], features [N, F], agent_type one-hot [N, 3].
+    pub fn forward(&self, image: Tensor<4>, features: Tensor<2>, agent_type: Tensor<2>, c: &Constants) -> AirOutput {
+        let device = image.device();
+        let n = image.dims()[0];
+        let pooled = self.backbone.forward(image);
+        let shared = relu(self.shared.forward(pooled.clone()));
+        let (mut logits, mut controls) = (Vec::new(), Vec::new());
+        for h in &self.heads {
+            let (l, r) = h.forward(shared.clone(), features.clone());
+            logits.push(l);
+            controls.push(r);
+        }
+        let logits = select(&agent_type, logits);
+        let controls = select(&agent_type, controls);
+        let mask = Tensor::<2>::from_data(TensorData::new(c.mask.clone(), [3, K]), &device);
+        let logits = logits + agent_type.clone().matmul(mask);
+        let anchors = Tensor::<2>::from_data(TensorData::new(c.anchors.clone(), [3, K * FUTURE_STEPS * 2]), &device);
+        let anchors: Tensor<4> = agent_type.matmul(anchors).reshape([n, K, FUTURE_STEPS, 2]);
+        let basis =
+            Tensor::<2>::from_data(TensorData::new(Constants::basis_t(), [NUM_CONTROL_POINTS, FUTURE_STEPS]), &device);
+        let residual: Tensor<4> =
+            controls.reshape([n * K * 2, NUM_CONTROL_POINTS]).matmul(basis).reshape([n, K, 2, FUTURE_STEPS]);
+        let trajectories = anchors + residual.swap_dims(2, 3);
+        AirOutput { logits, trajectories, shared, pooled }
+    }
+
+    /// The ONNX graph of this network (inference mode), inputs and outputs
+    /// named as `air2::contract::io` says.
+    pub fn to_onnx(&self, c: &Constants, height: usize, width: usize, metadata: &[(&str, String)]) -> Vec<u8> {
+        let mut g = GraphBuilder::new("air");
+        let batch = Dim::Named("batch");
+        let image =
+            g.input(io::IMAGE, &[batch.clone(), Dim::Fixed(3), Dim::Fixed(height as i64), Dim::Fixed(width as i64)]);
+        let features = g.input(io::FEATURES, &[batch.clone(), Dim::Fixed(FEATURE_LEN as i64)]);
+        let agent_type = g.input(io::AGENT_TYPE, &[batch.clone(), Dim::Fixed(3)]);
+        let out = self.onnx_body(&mut g, &image, &features, &agent_type, c);
+        g.output(io::LOGITS, &out.logits, &[batch.clone(), Dim::Fixed(K as i64)]);
+        g.output(
+            io::TRAJECTORIES,
+            &out.trajectories,
+            &[batch, Dim::Fixed(K as i64), Dim::Fixed(FUTURE_STEPS as i64), Dim::Fixed(2)],
+        );
+        g.finish("air2-train", metadata)
+    }
+
+    /// Adds the network to `g`; returns the names of its outputs.
+    pub fn onnx_body(
+        &self,
+        g: &mut GraphBuilder,
+        image: &str,
+        features: &str,
+        agent_type: &str,
+        c: &Constants,
+    ) -> OnnxOutputs {
+        let mut x = image.to_string();
+        for conv in &self.backbone.convs {
+            let w = conv.weight.val();
+            let shape: [usize; 4] = w.dims();
+            let wv = tensor_vec(w);
+            let bv = conv.bias.as_ref().map(|b| tensor_vec(b.val()));
+            x = g.conv2d(&x, &wv, bv.as_deref(), shape, [2, 2], [1, 1], 1);
+            x = g.relu(&x);
+        }
+        let pooled = g.global_average_pool(&x);
+        let shared = linear(g, &self.shared, &pooled);
+        let shared = g.relu(&shared);
+        let (mut logits, mut controls) = (Vec::new(), Vec::new());
+        for h in &self.heads {
+            let past = linear(g, &h.past1, features);
+            let past = g.relu(&past);
+            let past = linear(g, &h.past2, &past);
+            let img = linear(g, &h.image, &shared);
+            let hidden = g.add(&img, &past);
+            let hidden = g.relu(&hidden);
+            logits.push(linear(g, &h.logits, &hidden));
+            controls.push(linear(g, &h.controls, &hidden));
+        }
+        let logits = onnx_select(g, agent_type, &logits);
+        let controls = onnx_select(g, agent_type, &controls);
+        let mask = g.constant("anchor_mask", &[3, K as i64], &c.mask);
+        let mask = g.op("MatMul", &[agent_type, &mask], vec![]);
+        let logits = g.add(&logits, &mask);
+        let anchors = g.constant("anchors", &[3, (K * FUTURE_STEPS * 2) as i64], &c.anchors);
+        let anchors = g.op("MatMul", &[agent_type, &anchors], vec![]);
+        let anchors = g.reshape(&anchors, &[-1, K as i64, FUTURE_STEPS as i64, 2]);
+        let basis =
+            g.constant("spline_basis_t", &[NUM_CONTROL_POINTS as i64, FUTURE_STEPS as i64], &Constants::basis_t());
+        let per_axis = g.reshape(&controls, &[-1, K as i64, 2, NUM_CONTROL_POINTS as i64]);
+        let residual = g.op("MatMul", &[&per_axis, &basis], vec![]);
+        let residual = g.op("Transpose", &[&residual], vec![air2::onnx::attr_ints("perm", &[0, 1, 3, 2])]);
+        let trajectories = g.add(&anchors, &residual);
+        OnnxOutputs { logits, trajectories, shared, pooled }
+    }
+}
+
+/// Value names of the network's outputs inside a graph.
+#[allow(dead_code)] // `shared` and `pooled` feed AIR²'s joint head
+pub struct OnnxOutputs {
+    pub logits: String,
+    pub trajectories: String,
+    pub shared: String,
+    pub pooled: String,
+}
+
+pub fn tensor_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("float tensor")
+}
+
+/// A burn `Linear` as an ONNX Gemm (burn stores weights [in, out]).
+pub fn linear(g: &mut GraphBuilder, l: &Linear, x: &str) -> String {
+    let w = l.weight.val();
+    let [d_in, d_out] = w.dims();
+    let wv = tensor_vec(w);
+    let bv = l.bias.as_ref().map(|b| tensor_vec(b.val()));
+    g.linear(x, &wv, bv.as_deref(), d_in, d_out)
+}
+
+/// `select` in ONNX: sum over t of (onehot @ e_t) * outs[t].
+pub fn onnx_select(g: &mut GraphBuilder, onehot: &str, outs: &[String]) -> String {
+    let mut acc: Option<String> = None;
+    for (t, o) in outs.iter().enumerate() {
+        let mut e = vec![0f32; outs.len()];
+        e[t] = 1.0;
+        let e = g.constant("type_select", &[outs.len() as i64, 1], &e);
+        let w = g.op("MatMul", &[onehot, &e], vec![]);
+        let term = g.mul(o, &w);
+        acc = Some(match acc {
+            None => term,
+            Some(a) => g.add(&a, &term),
+        });
+    }
+    acc.expect("at least one head")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use air2::anchors::TypeAnchors;
+    use burn::optim::{AdamWConfig, GradientsParams};
+    use burn::tensor::Distribution;
+    use ort::value::Tensor as OrtTensor;
+
+    fn anchor_set() -> AnchorSet {
+        let head = |n: usize| {
+            TypeAnchors::new(
+                (0..n)
+                    .map(|k| {
+                        std::array::from_fn(|t| {
+                            [(t + 1) as f32 * 0.1 * (k + 1) as f32, (k as f32 - 2.0) * 0.02 * t as f32]
+                        })
+                    })
+                    .collect(),
+            )
+            .unwrap()
+        };
+        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30) }
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    /// burn's forward pass and ONNX Runtime's on the exported graph agree,
+    /// for a model trained a few steps, on random inputs and a real raster.
+    #[test]
+    fn burn_and_onnx_runtime_agree() {
+        let (h, w) = (224, 448);
+        let anchors = anchor_set();
+        let consts = Constants::new(&anchors);
+        let ad = Device::flex().autodiff();
+        let mut model = crate::train::init_model(&ad, 3);
+        let mut optim = AdamWConfig::new().init();
+        for _ in 0..2 {
+            let image = Tensor::<4>::random([2, 3, h, w], Distribution::Uniform(0.0, 1.0), &ad);
+            let features = Tensor::<2>::random([2, FEATURE_LEN], Distribution::Normal(0.0, 1.0), &ad);
+            let onehot = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0, 0.0, 0.0, 0.0, 1.0], [2, 3]), &ad);
+            let out = model.forward(image, features, onehot, &consts);
+            let loss = out.logits.slice([0..2, 0..8]).exp().mean() + out.trajectories.square().mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(1e-3, model, grads);
+        }
+        let model = model.valid();
+        let onnx = model.to_onnx(&consts, h, w, &[]);
+        let mut session = air2::runtime::session_from_memory(&onnx, &air2::runtime::SessionOptions::default()).unwrap();
+        let device = Device::flex();
+
+        // A real raster of the shipped fixture plus a random image.
+        let scenario = &air2::tfrecord::read_scenarios(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../tests/fixtures/intersections.tfrecord"
+        ))
+        .unwrap()[0];
+        let scene = air2::scene::Scene::from_womd(scenario, &air2::scene::Limits::default(), "s").unwrap();
+        let agent = scene.agent_index(scene.objects_of_interest[0]).unwrap();
+        let raster = air2::raster::Rasterizer::new(air2::raster::RasterConfig::default()).unwrap();
+        let mut image = raster.render(&scene, agent, None).unwrap().to_chw();
+        image.extend((0..3 * h * w).map(|i| ((i * 7919) % 1000) as f32 / 1000.0));
+        let mut features = air2::features::agent_features(&scene, agent).unwrap().as_slice().to_vec();
+        features.extend((0..FEATURE_LEN).map(|i| (i as f32 * 0.37).sin() * 3.0));
+        let onehot = vec![0.0f32, 1.0, 0.0, 0.0, 0.0, 1.0];
+
+        let out = model.forward(
+            Tensor::from_data(TensorData::new(image.clone(), [2, 3, h, w]), &device),
+            Tensor::from_data(TensorData::new(features.clone(), [2, FEATURE_LEN]), &device),
+            Tensor::from_data(TensorData::new(onehot.clone(), [2, 3]), &device),
+            &consts,
+        );
+        let burn_logits = tensor_vec(out.logits);
+        let burn_traj = tensor_vec(out.trajectories);
+
+        let outputs = session
+            .run(ort::inputs![
+                io::IMAGE => OrtTensor::from_array(([2usize, 3, h, w], image)).unwrap(),
+                io::FEATURES => OrtTensor::from_array(([2usize, FEATURE_LEN], features)).unwrap(),
+                io::AGENT_TYPE => OrtTensor::from_array(([2usize, 3], onehot)).unwrap(),
+            ])
+            .unwrap();
+        let (_, ort_logits) = outputs[io::LOGITS].try_extract_tensor::<f32>().unwrap();
+        let (shape, ort_traj) = outputs[io::TRAJECTORIES].try_extract_tensor::<f32>().unwrap();
+        assert_eq!(&shape[..], &[2, K as i64, FUTURE_STEPS as i64, 2]);
+        // Real anchors: pedestrian (8) for row 0, cyclist (30) for row 1.
+        let real = |row: usize, n: usize| (row * K..row * K + n).collect::<Vec<_>>();
+        for (row, n) in [(0, 8), (1, 30)] {
+            let b: Vec<f32> = real(row, n).iter().map(|&i| burn_logits[i]).collect();
+            let o: Vec<f32> = real(row, n).iter().map(|&i| ort_logits[i]).collect();
+            assert!(max_diff(&b, &o) < 1e-4, "logits differ by {}", max_diff(&b, &o));
+            for i in row * K + n..(row + 1) * K {
+                assert!(burn_logits[i] < -1e8 && ort_logits[i] < -1e8, "padded anchors are masked");
+            }
+        }
+        let d = max_diff(&burn_traj, ort_traj);
+        assert!(d < 1e-4, "trajectories differ by {d}");
+        // The trajectories are anchors plus a residual, not just anchors.
+        assert!(burn_traj.iter().any(|v| v.abs() > 0.01));
+    }
+
+    #[test]
+    fn zero_controls_give_the_anchors_and_masks_follow_the_type() {
+        let anchors = anchor_set();
+        let c = Constants::new(&anchors);
+        assert_eq!(c.anchors.len(), 3 * K * FUTURE_STEPS * 2);
+        assert_eq!(c.mask[..32].iter().filter(|&&m| m == 0.0).count(), 32);
+        assert_eq!(c.mask[32..64].iter().filter(|&&m| m == 0.0).count(), 8);
+        assert_eq!(c.mask[64..].iter().filter(|&&m| m == 0.0).count(), 30);
+        // basis_t is BASIS transposed.
+        let bt = Constants::basis_t();
+        assert_eq!(bt[3 * FUTURE_STEPS + 17], BASIS[17][3]);
+    }
+}

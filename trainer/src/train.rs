@@ -1,0 +1,344 @@
+//! `air2-train train-air`: the AIR training loop on the flex CPU backend,
+//! and `export`.
+//!
+//! Examples come from marginal shards; each step samples the three agent
+//! types with equal probability (WOMD is mostly vehicles), assigns each
+//! example its nearest anchor (DESIGN §7, the library's `nearest_anchor`),
+//! and minimises the AIR loss: -w_cls log p[a*] + 1/2 sum_t of the masked
+//! squared error of mode a*. AdamW with linear warm-up and cosine decay.
+//! A run folder holds the config, a JSONL log, a PNG of the loss curves,
+//! the checkpoint (resumable) and the exported ONNX model.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use air2::anchors::{AnchorSet, K};
+use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata};
+use air2::features::FEATURE_LEN;
+use air2::raster::unit;
+use air2::scene::{AgentType, FUTURE_STEPS};
+
+use crate::examples::Shard;
+use crate::model::{AirNet, AirOutput, Constants};
+
+/// One run's configuration (TOML), saved into the run folder.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Marginal shard folders.
+    pub shards: Vec<PathBuf>,
+    /// Anchors JSON from `air2-train anchors`.
+    pub anchors: PathBuf,
+    /// Run folder.
+    pub out: PathBuf,
+    #[serde(default = "default_name")]
+    pub name: String,
+    #[serde(default = "default_version")]
+    pub version: String,
+    /// Only `small` so far.
+    #[serde(default = "default_backbone")]
+    pub backbone: String,
+    #[serde(default = "default_steps")]
+    pub steps: usize,
+    #[serde(default = "default_batch")]
+    pub batch_size: usize,
+    #[serde(default = "default_lr")]
+    pub learning_rate: f64,
+    #[serde(default = "default_warmup")]
+    pub warmup_steps: usize,
+    #[serde(default = "default_wd")]
+    pub weight_decay: f32,
+    /// Weight of the classification term (the paper's w_cls).
+    #[serde(default = "default_w_cls")]
+    pub w_cls: f32,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "default_checkpoint")]
+    pub checkpoint_every: usize,
+}
+
+fn default_name() -> String {
+    "air2-air".into()
+}
+fn default_version() -> String {
+    "0".into()
+}
+fn default_backbone() -> String {
+    "small".into()
+}
+fn default_steps() -> usize {
+    200
+}
+fn default_batch() -> usize {
+    16
+}
+fn default_lr() -> f64 {
+    1e-3
+}
+fn default_warmup() -> usize {
+    20
+}
+fn default_wd() -> f32 {
+    1e-4
+}
+fn default_w_cls() -> f32 {
+    60.0
+}
+fn default_checkpoint() -> usize {
+    50
+}
+
+/// Learning rate at `step`: linear warm-up, then cosine decay to 5%.
+pub fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
+    if step < cfg.warmup_steps {
+        return cfg.learning_rate * (step + 1) as f64 / cfg.warmup_steps as f64;
+    }
+    let span = (cfg.steps.saturating_sub(cfg.warmup_steps)).max(1) as f64;
+    let t = ((step - cfg.warmup_steps) as f64 / span).min(1.0);
+    cfg.learning_rate * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
+}
+
+/// Parameters are created lazily in burn 0.22: touch them all right after
+/// seeding so that initialisation is deterministic.
+struct TouchParams;
+impl ModuleVisitor for TouchParams {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
+/// A seeded, fully initialised network.
+pub fn init_model(device: &Device, seed: u64) -> AirNet {
+    device.seed(seed);
+    let m = AirNet::small(device);
+    m.visit(&mut TouchParams);
+    m
+}
+
+/// One training row: which shard, which row, its target anchor.
+#[derive(Clone, Copy)]
+struct Row {
+    shard: usize,
+    row: usize,
+    anchor: usize,
+}
+
+/// A batch as tensors.
+pub struct Batch {
+    pub image: Tensor<4>,
+    pub features: Tensor<2>,
+    pub agent_type: Tensor<2>,
+    pub anchor: Tensor<1, Int>,
+    pub future: Tensor<3>,
+    pub valid: Tensor<2>,
+}
+
+fn batch(shards: &[Shard], rows: &[Row], device: &Device) -> Batch {
+    let n = rows.len();
+    let raster = &shards[0].meta.raster;
+    let (h, w) = (raster.height as usize, raster.width as usize);
+    let mut image = Vec::with_capacity(n * 3 * h * w);
+    let mut features = Vec::with_capacity(n * FEATURE_LEN);
+    let mut agent_type = vec![0f32; n * 3];
+    let mut anchor = Vec::with_capacity(n);
+    let mut future = Vec::with_capacity(n * FUTURE_STEPS * 2);
+    let mut valid = Vec::with_capacity(n * FUTURE_STEPS);
+    for (i, r) in rows.iter().enumerate() {
+        let s = &shards[r.shard];
+        image.extend(s.image(r.row).iter().map(|&b| unit(b)));
+        features.extend(s.features(r.row));
+        agent_type[i * 3 + s.agent_type(r.row)] = 1.0;
+        anchor.push(r.anchor as i64);
+        future.extend(s.future(r.row));
+        valid.extend(s.valid(r.row).into_iter().map(|v| if v { 1.0f32 } else { 0.0 }));
+    }
+    Batch {
+        image: Tensor::from_data(TensorData::new(image, [n, 3, h, w]), device),
+        features: Tensor::from_data(TensorData::new(features, [n, FEATURE_LEN]), device),
+        agent_type: Tensor::from_data(TensorData::new(agent_type, [n, 3]), device),
+        anchor: Tensor::from_data(TensorData::new(anchor, [n]), device),
+        future: Tensor::from_data(TensorData::new(future, [n, FUTURE_STEPS, 2]), device),
+        valid: Tensor::from_data(TensorData::new(valid, [n, FUTURE_STEPS]), device),
+    }
+}
+
+/// The trajectory of each row's mode `index` [N] from [N, K, 80, 2].
+pub fn pick_mode(trajectories: Tensor<4>, index: Tensor<1, Int>) -> Tensor<3> {
+    let [n, _, t, d] = trajectories.dims();
+    let idx = index.reshape([n, 1, 1, 1]).repeat(&[1, 1, t, d]);
+    trajectories.gather(1, idx).reshape([n, t, d])
+}
+
+/// Masked squared error of `pred` [N, 80, 2] against `gt`, summed over steps,
+/// halved, per row [N].
+pub fn masked_sq_error(pred: Tensor<3>, gt: Tensor<3>, valid: Tensor<2>) -> Tensor<1> {
+    let [n, t, _] = pred.dims();
+    let per_step: Tensor<2> = (pred - gt).square().sum_dim(2).reshape([n, t]);
+    (per_step * valid).sum_dim(1).reshape([n]) * 0.5
+}
+
+/// The AIR loss (DESIGN §7): (total, classification, regression), batch means.
+pub fn air_loss(out: &AirOutput, b: &Batch, w_cls: f32) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    let n = b.anchor.dims()[0];
+    let cls = -log_softmax(out.logits.clone(), 1).gather(1, b.anchor.clone().reshape([n, 1])).mean();
+    let reg = masked_sq_error(pick_mode(out.trajectories.clone(), b.anchor.clone()), b.future.clone(), b.valid.clone())
+        .mean();
+    (cls.clone() * w_cls + reg.clone(), cls, reg)
+}
+
+#[derive(Serialize, Deserialize)]
+struct RunState {
+    step: usize,
+}
+
+/// Trains (or resumes) a run; returns the exported model's path.
+pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
+    if cfg.backbone != "small" {
+        bail!("backbone `{}`: only `small` is implemented so far", cfg.backbone);
+    }
+    let out = &cfg.out;
+    std::fs::create_dir_all(out.join("checkpoint"))?;
+    std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
+    let anchors: AnchorSet = serde_json::from_str(
+        &std::fs::read_to_string(&cfg.anchors).with_context(|| format!("{}", cfg.anchors.display()))?,
+    )?;
+    let consts = Constants::new(&anchors);
+    let shards: Vec<Shard> = cfg.shards.iter().map(|p| Shard::open(p)).collect::<Result<_, _>>()?;
+    let raster = shards.first().context("no shards")?.meta.raster.clone();
+    if shards.iter().any(|s| s.meta.raster != raster) {
+        bail!("shards were made with different raster configs");
+    }
+    // Rows by type, with their ground-truth anchor.
+    let mut by_type: [Vec<Row>; 3] = Default::default();
+    for (si, s) in shards.iter().enumerate() {
+        for r in 0..s.meta.rows {
+            let t = s.agent_type(r);
+            let traj = s.trajectory(r);
+            if let Ok(anchor) = anchors.nearest_anchor(AgentType::PREDICTED[t], &traj.points, &traj.valid) {
+                by_type[t].push(Row { shard: si, row: r, anchor });
+            }
+        }
+    }
+    let types: Vec<usize> = (0..3).filter(|&t| !by_type[t].is_empty()).collect();
+    if types.is_empty() {
+        bail!("the shards hold no usable examples");
+    }
+
+    let device = Device::flex().autodiff();
+    let mut model = init_model(&device, cfg.seed);
+    let mut optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
+    let mut start = 0;
+    let state_path = out.join("checkpoint/state.json");
+    if resume && state_path.is_file() {
+        let state: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
+        model = model
+            .try_load_file(out.join("checkpoint/model.bpk"))
+            .map_err(|e| anyhow::anyhow!("loading the checkpoint: {e:?}"))?;
+        optim = optim.load(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+        start = state.step;
+        tracing::info!(step = start, "resumed");
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
+    // Advance the sampler as if the skipped steps had run, so a resumed run
+    // sees the batches an uninterrupted one would.
+    let draw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Row> {
+        (0..cfg.batch_size)
+            .map(|_| {
+                let t = types[rng.random_range(0..types.len())];
+                by_type[t][rng.random_range(0..by_type[t].len())]
+            })
+            .collect()
+    };
+    for _ in 0..start {
+        draw(&mut rng);
+    }
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("log.jsonl"))?;
+    let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").unwrap(),
+    );
+    bar.set_position(start as u64);
+    let started = Instant::now();
+    for step in start..cfg.steps {
+        let t0 = Instant::now();
+        let rows = draw(&mut rng);
+        let b = batch(&shards, &rows, &device);
+        let out_t = model.forward(b.image.clone(), b.features.clone(), b.agent_type.clone(), &consts);
+        let (loss, cls, reg) = air_loss(&out_t, &b, cfg.w_cls);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let lr = learning_rate(cfg, step);
+        model = optim.step(lr, model, grads);
+        let (l, c, r) = (loss.into_scalar::<f32>(), cls.into_scalar::<f32>(), reg.into_scalar::<f32>());
+        if !l.is_finite() {
+            bail!("loss is {l} at step {step}");
+        }
+        writeln!(
+            log,
+            "{}",
+            serde_json::json!({"step": step, "loss": l, "cls": c, "reg": r, "lr": lr, "seconds": t0.elapsed().as_secs_f64()})
+        )?;
+        bar.inc(1);
+        bar.set_message(format!("loss {l:.2} (cls {c:.3}, reg {r:.2})"));
+        if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == cfg.steps {
+            checkpoint(&model, &optim, out, step + 1)?;
+        }
+    }
+    bar.finish_and_clear();
+    tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
+    crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
+    export(cfg, &model.valid(), &anchors, &raster, &out.join("air.onnx"))?;
+    Ok(out.join("air.onnx"))
+}
+
+fn checkpoint(model: &AirNet, optim: &ModuleOptimizer, out: &Path, step: usize) -> anyhow::Result<()> {
+    model.clone().save_file(out.join("checkpoint/model.bpk")).map_err(|e| anyhow::anyhow!("saving model: {e:?}"))?;
+    optim.save(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimizer: {e:?}"))?;
+    std::fs::write(out.join("checkpoint/state.json"), serde_json::to_string(&RunState { step })?)?;
+    Ok(())
+}
+
+/// Writes the inference model as ONNX with its contract metadata.
+pub fn export(
+    cfg: &TrainConfig,
+    model: &AirNet,
+    anchors: &AnchorSet,
+    raster: &air2::raster::RasterConfig,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let mut meta = ModelMetadata::new(ModelKind::Air, &cfg.name, &cfg.version, raster.clone(), anchors.clone());
+    meta.training = serde_json::json!({
+        "config": cfg,
+        "shards": cfg.shards.iter().map(|s| s.display().to_string()).collect::<Vec<_>>(),
+        "anchors_per_type": AgentType::PREDICTED.map(|t| anchors.get(t).map_or(0, |h| h.count())),
+        "num_anchors": K,
+    });
+    meta.check()?;
+    let bytes = model.to_onnx(
+        &Constants::new(anchors),
+        raster.height as usize,
+        raster.width as usize,
+        &[(METADATA_KEY, meta.to_json())],
+    );
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Re-exports a run folder's checkpoint.
+pub fn export_run(run: &Path, path: &Path) -> anyhow::Result<()> {
+    let cfg: TrainConfig = toml::from_str(&std::fs::read_to_string(run.join("config.toml"))?)?;
+    let anchors: AnchorSet = serde_json::from_str(&std::fs::read_to_string(&cfg.anchors)?)?;
+    let shard = Shard::open(cfg.shards.first().context("no shards in config")?)?;
+    let device = Device::flex();
+    let model = init_model(&device, cfg.seed)
+        .try_load_file(run.join("checkpoint/model.bpk"))
+        .map_err(|e| anyhow::anyhow!("loading {}: {e:?}", run.join("checkpoint/model.bpk").display()))?;
+    export(&cfg, &model, &anchors, &shard.meta.raster, path)
+}

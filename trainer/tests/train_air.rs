@@ -1,0 +1,84 @@
+//! The whole AIR pipeline, tiny: simulate -> examples -> anchors ->
+//! train-air (a few steps, then resumed) -> export -> ONNX Runtime loads the
+//! model, its metadata passes the library's contract check, and it answers
+//! with the promised shapes.
+
+use std::process::Command;
+
+use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata, io};
+
+fn run(args: &[&str]) -> String {
+    let o = Command::new(env!("CARGO_BIN_EXE_air2-train")).args(args).output().unwrap();
+    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout).unwrap()
+}
+
+#[test]
+fn simulate_to_onnx_in_miniature() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).to_str().unwrap().to_string();
+    run(&["simulate", "--scenarios", "30", "--seed", "4", "--out", &d("s.tfrecord")]);
+    run(&["examples", "--scenarios", &d("s.tfrecord"), "--out", &d("shard")]);
+    run(&["anchors", "--shards", &d("shard"), "--out", &d("anchors.json")]);
+    let config = format!(
+        "shards = [{:?}]\nanchors = {:?}\nout = {:?}\nname = \"tiny\"\nversion = \"test\"\nsteps = 4\nbatch_size = 2\nwarmup_steps = 1\ncheckpoint_every = 2\n",
+        d("shard"),
+        d("anchors.json"),
+        d("run")
+    );
+    std::fs::write(d("air.toml"), &config).unwrap();
+    // Stop after 2 steps (a config with steps = 2), then resume to 4.
+    std::fs::write(d("air2.toml"), config.replace("steps = 4", "steps = 2")).unwrap();
+    run(&["train-air", "--config", &d("air2.toml")]);
+    let model_path = run(&["train-air", "--config", &d("air.toml"), "--resume"]);
+    let log = std::fs::read_to_string(d("run/log.jsonl")).unwrap();
+    let steps: Vec<u64> =
+        log.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [0, 1, 2, 3], "resumed where it stopped");
+    assert!(dir.path().join("run/loss.png").is_file());
+    assert!(dir.path().join("run/config.toml").is_file());
+
+    let bytes = std::fs::read(model_path.trim()).unwrap();
+    let mut session = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
+    let meta = ModelMetadata::from_json(session.metadata().unwrap().custom(METADATA_KEY).as_deref()).unwrap();
+    assert_eq!(meta.kind, ModelKind::Air);
+    assert_eq!((meta.name.as_str(), meta.version.as_str()), ("tiny", "test"));
+    let (h, w) = (meta.raster.height as usize, meta.raster.width as usize);
+    let outputs = session
+        .run(ort::inputs![
+            io::IMAGE => ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.5f32; 3 * h * w])).unwrap(),
+            io::FEATURES => ort::value::Tensor::from_array(([1usize, meta.features.len()], vec![0.0f32; meta.features.len()])).unwrap(),
+            io::AGENT_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
+        ])
+        .unwrap();
+    let (shape, logits) = outputs[io::LOGITS].try_extract_tensor::<f32>().unwrap();
+    assert_eq!(&shape[..], &[1, 32]);
+    assert!(logits.iter().all(|v| v.is_finite()));
+    let (shape, _) = outputs[io::TRAJECTORIES].try_extract_tensor::<f32>().unwrap();
+    assert_eq!(&shape[..], &[1, 32, 80, 2]);
+
+    // Resuming gives the model an uninterrupted run gives.
+    std::fs::write(
+        d("straight.toml"),
+        config.replace(&format!("out = {:?}", d("run")), &format!("out = {:?}", d("straight"))),
+    )
+    .unwrap();
+    let straight = run(&["train-air", "--config", &d("straight.toml")]);
+    let answer = |path: &str| {
+        let bytes = std::fs::read(path.trim()).unwrap();
+        let mut s = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
+        let out = s
+            .run(ort::inputs![
+                io::IMAGE => ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.25f32; 3 * h * w])).unwrap(),
+                io::FEATURES => ort::value::Tensor::from_array(([1usize, meta.features.len()], vec![0.1f32; meta.features.len()])).unwrap(),
+                io::AGENT_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
+            ])
+            .unwrap();
+        out[io::LOGITS].try_extract_tensor::<f32>().unwrap().1.to_vec()
+    };
+    assert_eq!(answer(&model_path), answer(&straight), "resume is exact");
+
+    // export re-writes the same model from the run folder.
+    run(&["export", "--run", &d("run"), "--out", &d("again.onnx")]);
+    assert_eq!(std::fs::read(d("again.onnx")).unwrap(), bytes);
+}
