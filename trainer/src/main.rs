@@ -5,6 +5,7 @@
 
 mod anchors_cmd;
 mod examples;
+mod joint;
 mod model;
 mod plot;
 mod simulate;
@@ -56,6 +57,13 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
         /// Continue from the run folder's checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Train AIR² (joint head) from an AIR run; writes RUN/air2.onnx.
+    TrainAir2 {
+        #[arg(long)]
+        config: PathBuf,
         #[arg(long)]
         resume: bool,
     },
@@ -121,6 +129,15 @@ fn main() -> anyhow::Result<()> {
             )
             .with_context(|| format!("{}", config.display()))?;
             let model = train::train_air(&cfg, resume)?;
+            println!("{}", model.display());
+            Ok(())
+        }
+        Command::TrainAir2 { config, resume } => {
+            let cfg: joint::Air2Config = toml::from_str(
+                &std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?,
+            )
+            .with_context(|| format!("{}", config.display()))?;
+            let model = joint::train_air2(&cfg, resume)?;
             println!("{}", model.display());
             Ok(())
         }

@@ -129,7 +129,6 @@ impl Constants {
 }
 
 /// What the network gives for a batch.
-#[allow(dead_code)] // `shared` and `pooled` feed AIR²'s joint head
 pub struct AirOutput {
     /// [N, K], padded anchors masked.
     pub logits: Tensor<2>,
@@ -150,7 +149,7 @@ pub struct AirNet {
 
 /// Sum over types of `onehot[:, t] * outs[t]`: the head selection, written
 /// the same way in burn and in ONNX.
-fn select<const D: usize>(onehot: &Tensor<2>, outs: Vec<Tensor<D>>) -> Tensor<D> {
+pub fn select<const D: usize>(onehot: &Tensor<2>, outs: Vec<Tensor<D>>) -> Tensor<D> {
     let n = onehot.dims()[0];
     let mut acc: Option<Tensor<D>> = None;
     for (t, o) in outs.into_iter().enumerate() {
@@ -167,6 +166,11 @@ fn select<const D: usize>(onehot: &Tensor<2>, outs: Vec<Tensor<D>>) -> Tensor<D>
 }
 
 impl AirNet {
+    /// Channels of the pooled image embedding.
+    pub fn pooled_channels(&self) -> usize {
+        self.backbone.out_channels()
+    }
+
     pub fn small(device: &Device) -> Self {
         let backbone = Backbone::small(device);
         let shared = LinearConfig::new(backbone.out_channels(), SHARED).init(device);
@@ -269,7 +273,6 @@ impl AirNet {
 }
 
 /// Value names of the network's outputs inside a graph.
-#[allow(dead_code)] // `shared` and `pooled` feed AIR²'s joint head
 pub struct OnnxOutputs {
     pub logits: String,
     pub trajectories: String,

@@ -98,18 +98,18 @@ fn default_checkpoint() -> usize {
 }
 
 /// Learning rate at `step`: linear warm-up, then cosine decay to 5%.
-pub fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
-    if step < cfg.warmup_steps {
-        return cfg.learning_rate * (step + 1) as f64 / cfg.warmup_steps as f64;
+pub fn learning_rate(base: f64, warmup_steps: usize, steps: usize, step: usize) -> f64 {
+    if step < warmup_steps {
+        return base * (step + 1) as f64 / warmup_steps as f64;
     }
-    let span = (cfg.steps.saturating_sub(cfg.warmup_steps)).max(1) as f64;
-    let t = ((step - cfg.warmup_steps) as f64 / span).min(1.0);
-    cfg.learning_rate * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
+    let span = (steps.saturating_sub(warmup_steps)).max(1) as f64;
+    let t = ((step - warmup_steps) as f64 / span).min(1.0);
+    base * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
 }
 
 /// Parameters are created lazily in burn 0.22: touch them all right after
 /// seeding so that initialisation is deterministic.
-struct TouchParams;
+pub struct TouchParams;
 impl ModuleVisitor for TouchParams {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let _ = param.val();
@@ -196,8 +196,8 @@ pub fn air_loss(out: &AirOutput, b: &Batch, w_cls: f32) -> (Tensor<1>, Tensor<1>
 }
 
 #[derive(Serialize, Deserialize)]
-struct RunState {
-    step: usize,
+pub struct RunState {
+    pub step: usize,
 }
 
 /// Trains (or resumes) a run; returns the exported model's path.
@@ -274,7 +274,7 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
         let out_t = model.forward(b.image.clone(), b.features.clone(), b.agent_type.clone(), &consts);
         let (loss, cls, reg) = air_loss(&out_t, &b, cfg.w_cls);
         let grads = GradientsParams::from_grads(loss.backward(), &model);
-        let lr = learning_rate(cfg, step);
+        let lr = learning_rate(cfg.learning_rate, cfg.warmup_steps, cfg.steps, step);
         model = optim.step(lr, model, grads);
         let (l, c, r) = (loss.into_scalar::<f32>(), cls.into_scalar::<f32>(), reg.into_scalar::<f32>());
         if !l.is_finite() {
@@ -298,7 +298,7 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     Ok(out.join("air.onnx"))
 }
 
-fn checkpoint(model: &AirNet, optim: &ModuleOptimizer, out: &Path, step: usize) -> anyhow::Result<()> {
+pub fn checkpoint<M: Module>(model: &M, optim: &ModuleOptimizer, out: &Path, step: usize) -> anyhow::Result<()> {
     model.clone().save_file(out.join("checkpoint/model.bpk")).map_err(|e| anyhow::anyhow!("saving model: {e:?}"))?;
     optim.save(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimizer: {e:?}"))?;
     std::fs::write(out.join("checkpoint/state.json"), serde_json::to_string(&RunState { step })?)?;

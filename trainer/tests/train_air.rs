@@ -1,7 +1,7 @@
-//! The whole AIR pipeline, tiny: simulate -> examples -> anchors ->
-//! train-air (a few steps, then resumed) -> export -> ONNX Runtime loads the
-//! model, its metadata passes the library's contract check, and it answers
-//! with the promised shapes.
+//! The whole pipeline, tiny: simulate -> examples -> anchors -> train-air
+//! (a few steps, then resumed) -> export -> train-air2 from it -> ONNX
+//! Runtime loads both models, their metadata passes the library's contract
+//! check, and they answer with the promised shapes.
 
 use std::process::Command;
 
@@ -81,4 +81,44 @@ fn simulate_to_onnx_in_miniature() {
     // export re-writes the same model from the run folder.
     run(&["export", "--run", &d("run"), "--out", &d("again.onnx")]);
     assert_eq!(std::fs::read(d("again.onnx")).unwrap(), bytes);
+
+    // AIR² from the AIR run, on pair examples.
+    run(&["examples", "--scenarios", &d("s.tfrecord"), "--out", &d("pairs"), "--kind", "interaction-green"]);
+    std::fs::write(
+        d("joint.toml"),
+        format!(
+            "shards = [{:?}]\nanchors = {:?}\nair_run = {:?}\nout = {:?}\nsteps = 3\nbatch_size = 2\nwarmup_steps = 1\n",
+            d("pairs"),
+            d("anchors.json"),
+            d("run"),
+            d("joint")
+        ),
+    )
+    .unwrap();
+    let joint_path = run(&["train-air2", "--config", &d("joint.toml")]);
+    let log = std::fs::read_to_string(d("joint/log.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    for k in ["loss", "cls", "marginal", "reg"] {
+        assert!(first[k].as_f64().unwrap().is_finite(), "{k}");
+    }
+    let bytes = std::fs::read(joint_path.trim()).unwrap();
+    let mut session = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
+    let meta = ModelMetadata::from_json(session.metadata().unwrap().custom(METADATA_KEY).as_deref()).unwrap();
+    assert_eq!(meta.kind, ModelKind::Air2);
+    assert_eq!(meta.raster_mode, Some(air2::contract::RasterMode::Green));
+    let outputs = session
+        .run(ort::inputs![
+            io::IMAGE => ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.5f32; 3 * h * w])).unwrap(),
+            io::FEATURES => ort::value::Tensor::from_array(([1usize, meta.features.len()], vec![0.0f32; meta.features.len()])).unwrap(),
+            io::AGENT_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
+            io::PARTNER_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![0.0f32, 1.0, 0.0])).unwrap(),
+            io::PAIR_KIND => ort::value::Tensor::from_array(([1usize, 4], vec![0.0f32, 0.0, 1.0, 0.0])).unwrap(),
+        ])
+        .unwrap();
+    let (shape, joint) = outputs[io::JOINT_LOGITS].try_extract_tensor::<f32>().unwrap();
+    assert_eq!(&shape[..], &[1, 32, 32]);
+    // A vehicle (32 anchors) with a pedestrian partner (8 anchors here: at
+    // most 8) has its padded columns masked.
+    let peds = meta.anchors.pedestrian.count();
+    assert!(joint[peds] < -1e8 && joint[0].is_finite() && joint[0] > -1e8);
 }

@@ -1,0 +1,576 @@
+//! AIR² (DESIGN §6–7): the AIR network plus a joint head, its loss, its
+//! training loop (`air2-train train-air2`) and its ONNX export.
+//!
+//! The joint head reads concat(shared features, pooled image embedding) ->
+//! Dropout(0.2) -> Dense(300, ReLU) -> one K x K head per pair kind (selected
+//! by the one-hot pair kind), from this agent's point of view (row = own
+//! anchor, column = partner's). Padded rows (own type) and columns (partner
+//! type) are masked in the graph. Training runs both agents of a pair; the
+//! second grid is transposed and averaged with the first, as the server
+//! will do, and the AIR² loss is applied to the averaged grid.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::module::Module;
+use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::activation::{log_softmax, relu};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use air2::anchors::{AnchorSet, K};
+use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
+use air2::features::FEATURE_LEN;
+use air2::frame::PAIR_KINDS;
+use air2::onnx::{Dim, GraphBuilder};
+use air2::raster::unit;
+use air2::scene::{AgentType, FUTURE_STEPS};
+
+use crate::examples::{Shard, ShardKind};
+use crate::model::{AirNet, AirOutput, Constants, SHARED, linear, onnx_select};
+use crate::train::{RunState, TouchParams, checkpoint, learning_rate, masked_sq_error, pick_mode};
+
+/// Width of the joint head's hidden layer (the paper's 300).
+pub const JOINT_HIDDEN: usize = 300;
+
+#[derive(Module, Debug)]
+pub struct Air2Net {
+    pub air: AirNet,
+    dropout: Dropout,
+    hidden: Linear,
+    heads: Vec<Linear>,
+}
+
+pub struct Air2Output {
+    pub air: AirOutput,
+    /// [N, K, K], padded rows and columns masked.
+    pub joint: Tensor<3>,
+}
+
+impl Air2Net {
+    /// A joint head on top of `air`, which is typically a trained AIR.
+    pub fn new(air: AirNet, device: &Device) -> Self {
+        let pooled = air.pooled_channels();
+        Self {
+            air,
+            dropout: DropoutConfig::new(0.2).init(),
+            hidden: LinearConfig::new(SHARED + pooled, JOINT_HIDDEN).init(device),
+            heads: (0..PAIR_KINDS).map(|_| LinearConfig::new(JOINT_HIDDEN, K * K).init(device)).collect(),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        image: Tensor<4>,
+        features: Tensor<2>,
+        agent_type: Tensor<2>,
+        partner_type: Tensor<2>,
+        pair_kind: Tensor<2>,
+        c: &Constants,
+    ) -> Air2Output {
+        let device = image.device();
+        let n = image.dims()[0];
+        let air = self.air.forward(image, features, agent_type.clone(), c);
+        let x = Tensor::cat(vec![air.shared.clone(), air.pooled.clone()], 1);
+        let h = relu(self.hidden.forward(self.dropout.forward(x)));
+        let outs: Vec<Tensor<2>> = self.heads.iter().map(|l| l.forward(h.clone())).collect();
+        let joint = crate::model::select(&pair_kind, outs).reshape([n, K, K]);
+        let mask = Tensor::<2>::from_data(TensorData::new(c.mask.clone(), [3, K]), &device);
+        let rows: Tensor<3> = agent_type.matmul(mask.clone()).reshape([n, K, 1]);
+        let cols: Tensor<3> = partner_type.matmul(mask).reshape([n, 1, K]);
+        Air2Output { air, joint: joint + rows + cols }
+    }
+
+    pub fn to_onnx(&self, c: &Constants, height: usize, width: usize, metadata: &[(&str, String)]) -> Vec<u8> {
+        let mut g = GraphBuilder::new("air2");
+        let batch = Dim::Named("batch");
+        let image =
+            g.input(io::IMAGE, &[batch.clone(), Dim::Fixed(3), Dim::Fixed(height as i64), Dim::Fixed(width as i64)]);
+        let features = g.input(io::FEATURES, &[batch.clone(), Dim::Fixed(FEATURE_LEN as i64)]);
+        let agent_type = g.input(io::AGENT_TYPE, &[batch.clone(), Dim::Fixed(3)]);
+        let partner_type = g.input(io::PARTNER_TYPE, &[batch.clone(), Dim::Fixed(3)]);
+        let pair_kind = g.input(io::PAIR_KIND, &[batch.clone(), Dim::Fixed(PAIR_KINDS as i64)]);
+        let out = self.air.onnx_body(&mut g, &image, &features, &agent_type, c);
+        let x = g.concat(&[&out.shared, &out.pooled], 1);
+        let h = linear(&mut g, &self.hidden, &x);
+        let h = g.relu(&h);
+        let heads: Vec<String> = self.heads.iter().map(|l| linear(&mut g, l, &h)).collect();
+        let joint = onnx_select(&mut g, &pair_kind, &heads);
+        let joint = g.reshape(&joint, &[-1, K as i64, K as i64]);
+        let mask = g.constant("anchor_mask", &[3, K as i64], &c.mask);
+        let rows = g.op("MatMul", &[&agent_type, &mask], vec![]);
+        let rows = g.reshape(&rows, &[-1, K as i64, 1]);
+        let cols = g.op("MatMul", &[&partner_type, &mask], vec![]);
+        let cols = g.reshape(&cols, &[-1, 1, K as i64]);
+        let joint = g.add(&joint, &rows);
+        let joint = g.add(&joint, &cols);
+        g.output(io::LOGITS, &out.logits, &[batch.clone(), Dim::Fixed(K as i64)]);
+        g.output(
+            io::TRAJECTORIES,
+            &out.trajectories,
+            &[batch.clone(), Dim::Fixed(K as i64), Dim::Fixed(FUTURE_STEPS as i64), Dim::Fixed(2)],
+        );
+        g.output(io::JOINT_LOGITS, &joint, &[batch, Dim::Fixed(K as i64), Dim::Fixed(K as i64)]);
+        g.finish("air2-train", metadata)
+    }
+}
+
+/// log Σ exp over `dim`, stable.
+fn log_sum_exp<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
+    let m = x.clone().max_dim(dim);
+    m.clone() + (x - m).exp().sum_dim(dim).log()
+}
+
+/// A batch of B pairs as 2B rows: rows 0..B are agent 0 of each pair,
+/// rows B..2B agent 1.
+pub struct PairBatch {
+    pub image: Tensor<4>,
+    pub features: Tensor<2>,
+    pub agent_type: Tensor<2>,
+    pub partner_type: Tensor<2>,
+    pub pair_kind: Tensor<2>,
+    /// [2B]: each row's ground-truth anchor.
+    pub anchor: Tensor<1, Int>,
+    pub future: Tensor<3>,
+    pub valid: Tensor<2>,
+}
+
+/// The AIR² loss (DESIGN §7) of a pair batch: (total, cls, marginal, reg).
+pub fn air2_loss(out: &Air2Output, b: &PairBatch, w: &Weights) -> [Tensor<1>; 4] {
+    let n2 = b.anchor.dims()[0];
+    let n = n2 / 2;
+    // Agent 1's grid, transposed into agent 0's orientation, averaged.
+    let g0 = out.joint.clone().narrow(0, 0, n);
+    let g1 = out.joint.clone().narrow(0, n, n).swap_dims(1, 2);
+    let grid = (g0 + g1) * 0.5;
+    let logp: Tensor<3> = log_softmax(grid.reshape([n, K * K]), 1).reshape([n, K, K]);
+    let i_star = b.anchor.clone().narrow(0, 0, n);
+    let j_star = b.anchor.clone().narrow(0, n, n);
+    let row_idx = i_star.clone().reshape([n, 1, 1]).repeat(&[1, 1, K]);
+    let row: Tensor<3> = logp.clone().gather(1, row_idx); // [n, 1, K]
+    let cell: Tensor<3> = row.clone().gather(2, j_star.clone().reshape([n, 1, 1])); // [n, 1, 1]
+    let col_idx = j_star.reshape([n, 1, 1]).repeat(&[1, K, 1]);
+    let col: Tensor<3> = logp.gather(2, col_idx); // [n, K, 1]
+    let cls = -cell.reshape([n]).mean();
+    let marginal = -(log_sum_exp(row, 2).reshape([n]) + log_sum_exp(col, 1).reshape([n])).mean();
+    let reg =
+        masked_sq_error(pick_mode(out.air.trajectories.clone(), b.anchor.clone()), b.future.clone(), b.valid.clone())
+            .reshape([2, n])
+            .sum_dim(0)
+            .mean();
+    let total = reg.clone() * w.w_reg + (cls.clone() + marginal.clone() * w.w_m) * w.w_cls;
+    [total, cls, marginal, reg]
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct Weights {
+    pub w_cls: f32,
+    pub w_reg: f32,
+    pub w_m: f32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Air2Config {
+    /// Interaction shards (`examples --kind interaction-green`).
+    pub shards: Vec<PathBuf>,
+    /// The anchors the AIR model was trained with.
+    pub anchors: PathBuf,
+    /// The AIR run folder to start from (its checkpoint).
+    pub air_run: PathBuf,
+    pub out: PathBuf,
+    #[serde(default = "default_name")]
+    pub name: String,
+    #[serde(default = "default_version")]
+    pub version: String,
+    #[serde(default = "default_steps")]
+    pub steps: usize,
+    /// Pairs per step (each is two rows).
+    #[serde(default = "default_batch")]
+    pub batch_size: usize,
+    #[serde(default = "default_lr")]
+    pub learning_rate: f64,
+    #[serde(default = "default_warmup")]
+    pub warmup_steps: usize,
+    #[serde(default = "default_wd")]
+    pub weight_decay: f32,
+    #[serde(default = "default_w_cls")]
+    pub w_cls: f32,
+    #[serde(default = "default_one")]
+    pub w_reg: f32,
+    #[serde(default = "default_one")]
+    pub w_m: f32,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "default_checkpoint")]
+    pub checkpoint_every: usize,
+}
+
+fn default_name() -> String {
+    "air2-joint".into()
+}
+fn default_version() -> String {
+    "0".into()
+}
+fn default_steps() -> usize {
+    200
+}
+fn default_batch() -> usize {
+    8
+}
+fn default_lr() -> f64 {
+    5e-4
+}
+fn default_warmup() -> usize {
+    20
+}
+fn default_wd() -> f32 {
+    1e-4
+}
+fn default_w_cls() -> f32 {
+    60.0
+}
+fn default_one() -> f32 {
+    1.0
+}
+fn default_checkpoint() -> usize {
+    50
+}
+
+#[derive(Clone, Copy)]
+struct Pair {
+    shard: usize,
+    /// Row of agent 0; agent 1 is the next row.
+    row: usize,
+    anchors: [usize; 2],
+}
+
+fn pair_batch(shards: &[Shard], pairs: &[Pair], device: &Device) -> PairBatch {
+    let n = pairs.len();
+    let raster = &shards[0].meta.raster;
+    let (h, w) = (raster.height as usize, raster.width as usize);
+    let mut image = Vec::with_capacity(2 * n * 3 * h * w);
+    let mut features = Vec::with_capacity(2 * n * FEATURE_LEN);
+    let (mut agent_type, mut partner_type) = (vec![0f32; 2 * n * 3], vec![0f32; 2 * n * 3]);
+    let mut pair_kind = vec![0f32; 2 * n * PAIR_KINDS];
+    let mut anchor = Vec::with_capacity(2 * n);
+    let mut future = Vec::with_capacity(2 * n * FUTURE_STEPS * 2);
+    let mut valid = Vec::with_capacity(2 * n * FUTURE_STEPS);
+    for k in 0..2 {
+        for (i, p) in pairs.iter().enumerate() {
+            let s = &shards[p.shard];
+            let r = p.row + k;
+            let row = k * n + i;
+            image.extend(s.image(r).iter().map(|&b| unit(b)));
+            features.extend(s.features(r));
+            agent_type[row * 3 + s.agent_type(r)] = 1.0;
+            partner_type[row * 3 + s.partner_type(r).unwrap_or(0)] = 1.0;
+            pair_kind[row * PAIR_KINDS + s.pair_kind(r).unwrap_or(PAIR_KINDS - 1)] = 1.0;
+            anchor.push(p.anchors[k] as i64);
+            future.extend(s.future(r));
+            valid.extend(s.valid(r).into_iter().map(|v| if v { 1.0f32 } else { 0.0 }));
+        }
+    }
+    let m = 2 * n;
+    PairBatch {
+        image: Tensor::from_data(TensorData::new(image, [m, 3, h, w]), device),
+        features: Tensor::from_data(TensorData::new(features, [m, FEATURE_LEN]), device),
+        agent_type: Tensor::from_data(TensorData::new(agent_type, [m, 3]), device),
+        partner_type: Tensor::from_data(TensorData::new(partner_type, [m, 3]), device),
+        pair_kind: Tensor::from_data(TensorData::new(pair_kind, [m, PAIR_KINDS]), device),
+        anchor: Tensor::from_data(TensorData::new(anchor, [m]), device),
+        future: Tensor::from_data(TensorData::new(future, [m, FUTURE_STEPS, 2]), device),
+        valid: Tensor::from_data(TensorData::new(valid, [m, FUTURE_STEPS]), device),
+    }
+}
+
+/// Trains (or resumes) an AIR² run; returns the exported model's path.
+pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
+    let out = &cfg.out;
+    std::fs::create_dir_all(out.join("checkpoint"))?;
+    std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
+    let anchors: AnchorSet = serde_json::from_str(
+        &std::fs::read_to_string(&cfg.anchors).with_context(|| cfg.anchors.display().to_string())?,
+    )?;
+    let consts = Constants::new(&anchors);
+    let shards: Vec<Shard> = cfg.shards.iter().map(|p| Shard::open(p)).collect::<Result<_, _>>()?;
+    let raster = shards.first().context("no shards")?.meta.raster.clone();
+    if shards.iter().any(|s| s.meta.kind != ShardKind::InteractionGreen || s.meta.raster != raster) {
+        bail!("train-air2 needs interaction shards made with one raster config");
+    }
+    // Pairs, grouped by the pair's rarer type (cyclist > pedestrian > vehicle)
+    // and sampled with equal probability per group.
+    let mut by_class: [Vec<Pair>; 3] = Default::default();
+    for (si, s) in shards.iter().enumerate() {
+        for r in (0..s.meta.rows).step_by(2) {
+            let types = [s.agent_type(r), s.agent_type(r + 1)];
+            let a: Vec<usize> = (0..2)
+                .filter_map(|k| {
+                    let t = s.trajectory(r + k);
+                    anchors.nearest_anchor(AgentType::PREDICTED[types[k]], &t.points, &t.valid).ok()
+                })
+                .collect();
+            if a.len() == 2 {
+                by_class[types[0].max(types[1])].push(Pair { shard: si, row: r, anchors: [a[0], a[1]] });
+            }
+        }
+    }
+    let classes: Vec<usize> = (0..3).filter(|&c| !by_class[c].is_empty()).collect();
+    if classes.is_empty() {
+        bail!("the shards hold no usable pairs");
+    }
+
+    let device = Device::flex().autodiff();
+    device.seed(cfg.seed);
+    let air = crate::train::init_model(&device, cfg.seed)
+        .try_load_file(cfg.air_run.join("checkpoint/model.bpk"))
+        .map_err(|e| anyhow::anyhow!("loading the AIR checkpoint of {}: {e:?}", cfg.air_run.display()))?;
+    let mut model = Air2Net::new(air, &device);
+    model.visit(&mut TouchParams);
+    let mut optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
+    let mut start = 0;
+    let state_path = out.join("checkpoint/state.json");
+    if resume && state_path.is_file() {
+        let state: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
+        model = model
+            .try_load_file(out.join("checkpoint/model.bpk"))
+            .map_err(|e| anyhow::anyhow!("loading the checkpoint: {e:?}"))?;
+        optim = optim.load(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+        start = state.step;
+    }
+    let weights = Weights { w_cls: cfg.w_cls, w_reg: cfg.w_reg, w_m: cfg.w_m };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0a1e2);
+    let draw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Pair> {
+        (0..cfg.batch_size)
+            .map(|_| {
+                let c = classes[rng.random_range(0..classes.len())];
+                by_class[c][rng.random_range(0..by_class[c].len())]
+            })
+            .collect()
+    };
+    for _ in 0..start {
+        draw(&mut rng);
+    }
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("log.jsonl"))?;
+    let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").unwrap(),
+    );
+    bar.set_position(start as u64);
+    let started = Instant::now();
+    for step in start..cfg.steps {
+        let t0 = Instant::now();
+        let b = pair_batch(&shards, &draw(&mut rng), &device);
+        let o = model.forward(
+            b.image.clone(),
+            b.features.clone(),
+            b.agent_type.clone(),
+            b.partner_type.clone(),
+            b.pair_kind.clone(),
+            &consts,
+        );
+        let [loss, cls, marginal, reg] = air2_loss(&o, &b, &weights);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let lr = learning_rate(cfg.learning_rate, cfg.warmup_steps, cfg.steps, step);
+        model = optim.step(lr, model, grads);
+        let v = [loss, cls, marginal, reg].map(|t| t.into_scalar::<f32>());
+        if !v[0].is_finite() {
+            bail!("loss is {} at step {step}", v[0]);
+        }
+        writeln!(
+            log,
+            "{}",
+            serde_json::json!({"step": step, "loss": v[0], "cls": v[1], "marginal": v[2], "reg": v[3], "lr": lr, "seconds": t0.elapsed().as_secs_f64()})
+        )?;
+        bar.inc(1);
+        bar.set_message(format!("loss {:.2} (cls {:.3}, m {:.3}, reg {:.2})", v[0], v[1], v[2], v[3]));
+        if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == cfg.steps {
+            checkpoint(&model, &optim, out, step + 1)?;
+        }
+    }
+    bar.finish_and_clear();
+    tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
+    crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
+    export(cfg, &model.valid(), &anchors, &raster, &out.join("air2.onnx"))?;
+    Ok(out.join("air2.onnx"))
+}
+
+pub fn export(
+    cfg: &Air2Config,
+    model: &Air2Net,
+    anchors: &AnchorSet,
+    raster: &air2::raster::RasterConfig,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let mut meta = ModelMetadata::new(ModelKind::Air2, &cfg.name, &cfg.version, raster.clone(), anchors.clone());
+    meta.raster_mode = Some(RasterMode::Green);
+    meta.training =
+        serde_json::json!({ "config": cfg, "weights": {"w_cls": cfg.w_cls, "w_reg": cfg.w_reg, "w_m": cfg.w_m} });
+    meta.check()?;
+    let bytes = model.to_onnx(
+        &Constants::new(anchors),
+        raster.height as usize,
+        raster.width as usize,
+        &[(METADATA_KEY, meta.to_json())],
+    );
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use air2::anchors::TypeAnchors;
+    use burn::tensor::Distribution;
+    use ort::value::Tensor as OrtTensor;
+
+    fn anchor_set() -> AnchorSet {
+        let head = |n: usize| {
+            TypeAnchors::new(
+                (0..n).map(|k| std::array::from_fn(|t| [(t + 1) as f32 * 0.05 * (k + 1) as f32, 0.0])).collect(),
+            )
+            .unwrap()
+        };
+        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30) }
+    }
+
+    fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], d: &Device) -> Tensor<D> {
+        Tensor::from_data(TensorData::new(v, shape), d)
+    }
+
+    /// The AIR² loss against a hand computation where only a 2x2 corner of
+    /// the grid is unmasked.
+    #[test]
+    fn air2_loss_matches_a_hand_computation_on_a_2x2_grid() {
+        let d = Device::flex();
+        let masked = io::MASKED;
+        let mut g0 = vec![masked; K * K];
+        let mut g1 = vec![masked; K * K];
+        let (a, b) = ([[0.5f32, -1.0], [2.0, 0.3]], [[1.0f32, 0.2], [-0.4, 0.8]]);
+        for i in 0..2 {
+            for j in 0..2 {
+                g0[i * K + j] = a[i][j];
+                g1[i * K + j] = b[i][j];
+            }
+        }
+        let joint = tensor([g0, g1].concat(), [2, K, K], &d);
+        // Trajectories: mode m of row r is constant (r + m) metres in x.
+        let traj: Vec<f32> = (0..2)
+            .flat_map(|r| (0..K).flat_map(move |m| (0..FUTURE_STEPS).flat_map(move |_| [(r + m) as f32, 0.0])))
+            .collect();
+        let air = AirOutput {
+            logits: Tensor::zeros([2, K], &d),
+            trajectories: tensor(traj, [2, K, FUTURE_STEPS, 2], &d),
+            shared: Tensor::zeros([2, SHARED], &d),
+            pooled: Tensor::zeros([2, 1], &d),
+        };
+        let out = Air2Output { air, joint };
+        // Pair: agent 0's anchor i* = 1, agent 1's j* = 0; futures all zero,
+        // agent 0 valid at 10 steps, agent 1 at 4.
+        let valid: Vec<f32> = (0..FUTURE_STEPS)
+            .map(|t| f32::from(u8::from(t < 10)))
+            .chain((0..FUTURE_STEPS).map(|t| f32::from(u8::from(t < 4))))
+            .collect();
+        let batch = PairBatch {
+            image: Tensor::zeros([2, 3, 1, 1], &d),
+            features: Tensor::zeros([2, FEATURE_LEN], &d),
+            agent_type: Tensor::zeros([2, 3], &d),
+            partner_type: Tensor::zeros([2, 3], &d),
+            pair_kind: Tensor::zeros([2, PAIR_KINDS], &d),
+            anchor: Tensor::from_data(TensorData::new(vec![1i64, 0], [2]), &d),
+            future: Tensor::zeros([2, FUTURE_STEPS, 2], &d),
+            valid: tensor(valid, [2, FUTURE_STEPS], &d),
+        };
+        let w = Weights { w_cls: 60.0, w_reg: 1.0, w_m: 1.0 };
+        let [total, cls, marginal, reg] = air2_loss(&out, &batch, &w).map(|t| t.into_scalar::<f32>());
+
+        // By hand: G = (A + B^T) / 2, softmax over the 4 cells.
+        let g = |i: usize, j: usize| (a[i][j] + b[j][i]) / 2.0;
+        let z: f32 = (0..2).flat_map(|i| (0..2).map(move |j| g(i, j).exp())).sum();
+        let p = |i: usize, j: usize| g(i, j).exp() / z;
+        let want_cls = -p(1, 0).ln();
+        let want_m = -(p(1, 0) + p(1, 1)).ln() - (p(0, 0) + p(1, 0)).ln();
+        // Agent 0 mode 1 of row 0 is x = 1 at 10 steps; agent 1 mode 0 of
+        // row 1 is x = 1 at 4 steps: 0.5 * (10 + 4).
+        let want_reg = 0.5 * (10.0 + 4.0);
+        assert!((cls - want_cls).abs() < 1e-5, "cls {cls} vs {want_cls}");
+        assert!((marginal - want_m).abs() < 1e-5, "marginal {marginal} vs {want_m}");
+        assert!((reg - want_reg).abs() < 1e-5, "reg {reg} vs {want_reg}");
+        assert!((total - (want_reg + 60.0 * (want_cls + want_m))).abs() < 1e-3);
+    }
+
+    #[test]
+    fn burn_and_onnx_runtime_agree_on_air2() {
+        let (h, w) = (224, 448);
+        let anchors = anchor_set();
+        let consts = Constants::new(&anchors);
+        let ad = Device::flex().autodiff();
+        let air = crate::train::init_model(&ad, 5);
+        let mut model = Air2Net::new(air, &ad);
+        model.visit(&mut TouchParams);
+        let mut optim = AdamWConfig::new().init();
+        for _ in 0..2 {
+            let o = model.forward(
+                Tensor::<4>::random([2, 3, h, w], Distribution::Uniform(0.0, 1.0), &ad),
+                Tensor::<2>::random([2, FEATURE_LEN], Distribution::Normal(0.0, 1.0), &ad),
+                tensor(vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0], [2, 3], &ad),
+                tensor(vec![0.0, 1.0, 0.0, 1.0, 0.0, 0.0], [2, 3], &ad),
+                tensor(vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], [2, 4], &ad),
+                &consts,
+            );
+            let loss = o.joint.slice([0..2, 0..8, 0..8]).exp().mean() + o.air.trajectories.square().mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(1e-3, model, grads);
+        }
+        let model = model.valid();
+        let onnx = model.to_onnx(&consts, h, w, &[]);
+        let mut session = air2::runtime::session_from_memory(&onnx, &air2::runtime::SessionOptions::default()).unwrap();
+        let d = Device::flex();
+        let image: Vec<f32> = (0..2 * 3 * h * w).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+        let features: Vec<f32> = (0..2 * FEATURE_LEN).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let (at, pt, pk) = (
+            vec![0.0f32, 1.0, 0.0, 1.0, 0.0, 0.0],
+            vec![1.0f32, 0.0, 0.0, 0.0, 1.0, 0.0],
+            vec![0.0f32, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        );
+        let o = model.forward(
+            tensor(image.clone(), [2, 3, h, w], &d),
+            tensor(features.clone(), [2, FEATURE_LEN], &d),
+            tensor(at.clone(), [2, 3], &d),
+            tensor(pt.clone(), [2, 3], &d),
+            tensor(pk.clone(), [2, 4], &d),
+            &consts,
+        );
+        let burn_joint = crate::model::tensor_vec(o.joint);
+        let outputs = session
+            .run(ort::inputs![
+                io::IMAGE => OrtTensor::from_array(([2usize, 3, h, w], image)).unwrap(),
+                io::FEATURES => OrtTensor::from_array(([2usize, FEATURE_LEN], features)).unwrap(),
+                io::AGENT_TYPE => OrtTensor::from_array(([2usize, 3], at)).unwrap(),
+                io::PARTNER_TYPE => OrtTensor::from_array(([2usize, 3], pt)).unwrap(),
+                io::PAIR_KIND => OrtTensor::from_array(([2usize, 4], pk)).unwrap(),
+            ])
+            .unwrap();
+        let (shape, ort_joint) = outputs[io::JOINT_LOGITS].try_extract_tensor::<f32>().unwrap();
+        assert_eq!(&shape[..], &[2, K as i64, K as i64]);
+        // Row 0: pedestrian (8 real rows) with a vehicle partner (32 columns).
+        let mut worst = 0f32;
+        for (row, (nr, nc)) in [(0usize, (8usize, 32usize)), (1, (32, 8))] {
+            for i in 0..K {
+                for j in 0..K {
+                    let k = row * K * K + i * K + j;
+                    if i < nr && j < nc {
+                        worst = worst.max((burn_joint[k] - ort_joint[k]).abs());
+                    } else {
+                        assert!(burn_joint[k] < -1e8 && ort_joint[k] < -1e8, "padded cell ({row},{i},{j}) masked");
+                    }
+                }
+            }
+        }
+        assert!(worst < 1e-4, "joint logits differ by {worst}");
+    }
+}
