@@ -15,6 +15,7 @@ pub mod contract;
 pub mod features;
 pub mod fixture;
 pub mod frame;
+pub mod inference;
 pub mod onnx;
 pub mod proto;
 pub mod raster;

@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 use air2::anchors::{MaskedTrajectory, is_corrupt};
 use air2::features::{FEATURE_LEN, FeatureLayout, agent_features};
 use air2::frame::{future_in_agent_frame, pair_kind};
+use air2::inference::AirModel;
 use air2::raster::{RasterConfig, Rasterizer};
+use air2::runtime::SessionOptions;
 use air2::scene::{AgentType, FUTURE_STEPS, Limits, Scene};
 use air2::tfrecord::RecordReader;
 
@@ -30,6 +32,9 @@ pub enum ShardKind {
     Marginal,
     /// Both agents of `objects_of_interest`, rows 2i and 2i+1, partner green.
     InteractionGreen,
+    /// Both agents of the pair, each image its base raster plus the
+    /// partner's top-1 AIR prediction (re-rasterization).
+    InteractionRerasterized,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -42,6 +47,9 @@ pub struct ShardMeta {
     pub rows_per_type: [usize; 3],
     pub dropped_corrupt: usize,
     pub sources: Vec<String>,
+    /// The AIR model (name, version) that drew re-rasterized partners.
+    #[serde(default)]
+    pub air_model: Option<(String, String)>,
 }
 
 /// One example, before it is written.
@@ -60,13 +68,28 @@ fn type_index(t: AgentType) -> Option<u8> {
     AgentType::PREDICTED.iter().position(|&p| p == t).map(|i| i as u8)
 }
 
-fn example(r: &Rasterizer, scene: &Scene, agent: usize, partner: Option<usize>) -> anyhow::Result<Option<Example>> {
+/// How the partner appears in an interaction image.
+enum PartnerDrawing<'a> {
+    None,
+    Green(usize),
+    /// The partner and its predicted future (80 world points).
+    Overlay(usize, &'a [[f64; 2]]),
+}
+
+fn example(r: &Rasterizer, scene: &Scene, agent: usize, drawing: PartnerDrawing) -> anyhow::Result<Option<Example>> {
     let Some(agent_type) = type_index(scene.agents[agent].agent_type) else { return Ok(None) };
     let (future, valid) = future_in_agent_frame(scene, agent);
     if !valid.iter().any(|&v| v) {
         return Ok(None);
     }
-    let image = r.render(scene, agent, partner)?;
+    let (image, partner) = match drawing {
+        PartnerDrawing::None => (r.render(scene, agent, None)?, None),
+        PartnerDrawing::Green(p) => (r.render(scene, agent, Some(p))?, Some(p)),
+        PartnerDrawing::Overlay(p, future) => {
+            let base = r.render(scene, agent, None)?;
+            (r.overlay(&base, scene, agent, future)?, Some(p))
+        }
+    };
     let mut bytes = vec![0u8; r.config().chw_len()];
     image.write_chw_u8(&mut bytes);
     let f = agent_features(scene, agent)?;
@@ -80,7 +103,13 @@ fn example(r: &Rasterizer, scene: &Scene, agent: usize, partner: Option<usize>) 
 }
 
 /// Examples of one scene, and how many trajectories were dropped as corrupt.
-pub fn scene_examples(r: &Rasterizer, scene: &Scene, kind: ShardKind) -> anyhow::Result<(Vec<Example>, usize)> {
+/// Re-rasterized pairs need the AIR model.
+pub fn scene_examples(
+    r: &Rasterizer,
+    scene: &Scene,
+    kind: ShardKind,
+    air: Option<&mut AirModel>,
+) -> anyhow::Result<(Vec<Example>, usize)> {
     let corrupt = |a: usize| {
         let (points, valid) = future_in_agent_frame(scene, a);
         is_corrupt(&MaskedTrajectory { points, valid })
@@ -98,17 +127,27 @@ pub fn scene_examples(r: &Rasterizer, scene: &Scene, kind: ShardKind) -> anyhow:
                     dropped += 1;
                     continue;
                 }
-                out.extend(example(r, scene, a, None)?);
+                out.extend(example(r, scene, a, PartnerDrawing::None)?);
             }
         }
-        ShardKind::InteractionGreen => {
+        ShardKind::InteractionGreen | ShardKind::InteractionRerasterized => {
             let Ok([a, b]) = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest") else {
                 return Ok((out, 0));
             };
             if corrupt(a) || corrupt(b) {
                 return Ok((out, 1));
             }
-            if let (Some(ea), Some(eb)) = (example(r, scene, a, Some(b))?, example(r, scene, b, Some(a))?) {
+            let pair = if kind == ShardKind::InteractionGreen {
+                (example(r, scene, a, PartnerDrawing::Green(b))?, example(r, scene, b, PartnerDrawing::Green(a))?)
+            } else {
+                let air = air.context("re-rasterized examples need an AIR model (--air)")?;
+                let p = air.predict(scene, &[a, b])?;
+                (
+                    example(r, scene, a, PartnerDrawing::Overlay(b, &p[1].trajectories[0]))?,
+                    example(r, scene, b, PartnerDrawing::Overlay(a, &p[0].trajectories[0]))?,
+                )
+            };
+            if let (Some(ea), Some(eb)) = pair {
                 out.push(ea);
                 out.push(eb);
             }
@@ -131,9 +170,26 @@ pub fn columns(raster: &RasterConfig) -> [(&'static str, usize); 7] {
 }
 
 /// Reads `inputs` (in parallel over files; order fixed by file order) and
-/// writes one shard folder.
-pub fn write_shard(inputs: &[PathBuf], out: &Path, kind: ShardKind, raster: RasterConfig) -> anyhow::Result<ShardMeta> {
+/// writes one shard folder. `air` (an exported AIR model's bytes) draws the
+/// partners of re-rasterized pairs, through ONNX Runtime as the server does;
+/// its raster config is then the shard's.
+pub fn write_shard(
+    inputs: &[PathBuf],
+    out: &Path,
+    kind: ShardKind,
+    raster: RasterConfig,
+    air: Option<&[u8]>,
+) -> anyhow::Result<ShardMeta> {
     use rayon::prelude::*;
+    let opts = SessionOptions { intra_threads: 1, spinning: false };
+    let (raster, air_model) = match air {
+        Some(bytes) => {
+            let m = AirModel::load(bytes, &opts)?;
+            (m.metadata.raster.clone(), Some((m.metadata.name.clone(), m.metadata.version.clone())))
+        }
+        None if kind == ShardKind::InteractionRerasterized => bail!("re-rasterized examples need --air MODEL.onnx"),
+        None => (raster, None),
+    };
     let r = Rasterizer::new(raster.clone())?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut files: Vec<BufWriter<File>> = columns(&raster)
@@ -151,6 +207,7 @@ pub fn write_shard(inputs: &[PathBuf], out: &Path, kind: ShardKind, raster: Rast
         rows_per_type: [0; 3],
         dropped_corrupt: 0,
         sources: inputs.iter().map(|p| p.display().to_string()).collect(),
+        air_model,
     };
     // Files in chunks of 2 x cores: parallel reading and drawing, sequential
     // writing in file order, bounded memory.
@@ -159,13 +216,18 @@ pub fn write_shard(inputs: &[PathBuf], out: &Path, kind: ShardKind, raster: Rast
         let results: Vec<anyhow::Result<(Vec<Example>, usize)>> = group
             .par_iter()
             .map(|path| {
+                // One session per file: sessions are not shared across threads.
+                let mut model = match (air, kind) {
+                    (Some(bytes), ShardKind::InteractionRerasterized) => Some(AirModel::load(bytes, &opts)?),
+                    _ => None,
+                };
                 let mut all = Vec::new();
                 let mut dropped = 0;
                 for (i, record) in RecordReader::open(path)?.enumerate() {
                     let record = record?;
                     let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")
                         .with_context(|| format!("{} record {i}", path.display()))?;
-                    let (ex, d) = scene_examples(&r, &scene, kind)?;
+                    let (ex, d) = scene_examples(&r, &scene, kind, model.as_mut())?;
                     all.extend(ex);
                     dropped += d;
                 }

@@ -300,9 +300,13 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     let consts = Constants::new(&anchors);
     let shards: Vec<Shard> = cfg.shards.iter().map(|p| Shard::open(p)).collect::<Result<_, _>>()?;
     let raster = shards.first().context("no shards")?.meta.raster.clone();
-    if shards.iter().any(|s| s.meta.kind != ShardKind::InteractionGreen || s.meta.raster != raster) {
-        bail!("train-air2 needs interaction shards made with one raster config");
+    let mode = shards[0].meta.kind;
+    if !matches!(mode, ShardKind::InteractionGreen | ShardKind::InteractionRerasterized)
+        || shards.iter().any(|s| s.meta.kind != mode || s.meta.raster != raster)
+    {
+        bail!("train-air2 needs interaction shards of one kind (green or re-rasterized) and one raster config");
     }
+    let raster_mode = if mode == ShardKind::InteractionGreen { RasterMode::Green } else { RasterMode::Rerasterized };
     // Pairs, grouped by the pair's rarer type (cyclist > pedestrian > vehicle)
     // and sampled with equal probability per group.
     let mut by_class: [Vec<Pair>; 3] = Default::default();
@@ -395,7 +399,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     bar.finish_and_clear();
     tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
     crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
-    export(cfg, &model.valid(), &anchors, &raster, &out.join("air2.onnx"))?;
+    export(cfg, &model.valid(), &anchors, &raster, raster_mode, &out.join("air2.onnx"))?;
     Ok(out.join("air2.onnx"))
 }
 
@@ -404,10 +408,11 @@ pub fn export(
     model: &Air2Net,
     anchors: &AnchorSet,
     raster: &air2::raster::RasterConfig,
+    raster_mode: RasterMode,
     path: &Path,
 ) -> anyhow::Result<()> {
     let mut meta = ModelMetadata::new(ModelKind::Air2, &cfg.name, &cfg.version, raster.clone(), anchors.clone());
-    meta.raster_mode = Some(RasterMode::Green);
+    meta.raster_mode = Some(raster_mode);
     meta.training =
         serde_json::json!({ "config": cfg, "weights": {"w_cls": cfg.w_cls, "w_reg": cfg.w_reg, "w_m": cfg.w_m} });
     meta.check()?;

@@ -46,10 +46,15 @@ enum Command {
         /// Output shard folder.
         #[arg(long)]
         out: PathBuf,
-        /// marginal (tracks_to_predict, base raster) or interaction-green
-        /// (objects_of_interest, partner drawn green).
+        /// marginal (tracks_to_predict, base raster), interaction-green
+        /// (objects_of_interest, partner drawn green) or
+        /// interaction-rerasterized (partner's top-1 AIR prediction drawn).
         #[arg(long, value_enum, default_value = "marginal")]
         kind: ExampleKind,
+        /// The AIR model (ONNX) that predicts the partners of
+        /// interaction-rerasterized examples.
+        #[arg(long)]
+        air: Option<PathBuf>,
     },
     /// Train the AIR (marginal) network; writes RUN/air.onnx at the end.
     TrainAir {
@@ -94,6 +99,7 @@ enum Command {
 enum ExampleKind {
     Marginal,
     InteractionGreen,
+    InteractionRerasterized,
 }
 
 #[derive(clap::Args)]
@@ -156,13 +162,19 @@ fn main() -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Examples { scenarios, out, kind } => {
+        Command::Examples { scenarios, out, kind, air } => {
             let kind = match kind {
                 ExampleKind::Marginal => examples::ShardKind::Marginal,
                 ExampleKind::InteractionGreen => examples::ShardKind::InteractionGreen,
+                ExampleKind::InteractionRerasterized => examples::ShardKind::InteractionRerasterized,
+            };
+            let air = match air {
+                Some(p) => Some(std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?),
+                None => None,
             };
             let started = Instant::now();
-            let meta = examples::write_shard(&scenarios, &out, kind, air2::raster::RasterConfig::default())?;
+            let meta =
+                examples::write_shard(&scenarios, &out, kind, air2::raster::RasterConfig::default(), air.as_deref())?;
             tracing::info!(
                 rows = meta.rows,
                 vehicle = meta.rows_per_type[0],

@@ -121,4 +121,36 @@ fn simulate_to_onnx_in_miniature() {
     // most 8) has its padded columns masked.
     let peds = meta.anchors.pedestrian.count();
     assert!(joint[peds] < -1e8 && joint[0].is_finite() && joint[0] > -1e8);
+
+    // Re-rasterized pairs: the partner's top-1 AIR prediction, drawn in
+    // orange over the base raster, through ONNX Runtime.
+    run(&[
+        "examples",
+        "--scenarios",
+        &d("s.tfrecord"),
+        "--out",
+        &d("rr"),
+        "--kind",
+        "interaction-rerasterized",
+        "--air",
+        model_path.trim(),
+    ]);
+    let rr: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("rr/meta.json")).unwrap()).unwrap();
+    assert_eq!(rr["air_model"][0], "tiny");
+    let green: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("pairs/meta.json")).unwrap()).unwrap();
+    assert_eq!(rr["rows"], green["rows"]);
+    let (a, b) = (std::fs::read(d("rr/images.u8")).unwrap(), std::fs::read(d("pairs/images.u8")).unwrap());
+    assert_eq!(a.len(), b.len());
+    assert_ne!(a, b, "partners are drawn differently");
+    let joint_rr = std::fs::read_to_string(d("joint.toml"))
+        .unwrap()
+        .replace(&d("pairs"), &d("rr"))
+        .replace(&d("joint"), &d("joint-rr"));
+    std::fs::write(d("joint-rr.toml"), joint_rr).unwrap();
+    let rr_model = run(&["train-air2", "--config", &d("joint-rr.toml")]);
+    let bytes = std::fs::read(rr_model.trim()).unwrap();
+    let session = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
+    let meta = ModelMetadata::from_json(session.metadata().unwrap().custom(METADATA_KEY).as_deref()).unwrap();
+    assert_eq!(meta.raster_mode, Some(air2::contract::RasterMode::Rerasterized));
 }
