@@ -331,7 +331,12 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
 
     let device = Device::flex().autodiff();
     device.seed(cfg.seed);
-    let air = crate::train::init_model(&device, cfg.seed)
+    // The backbone is the AIR run's.
+    let air_cfg: crate::train::TrainConfig = toml::from_str(
+        &std::fs::read_to_string(cfg.air_run.join("config.toml"))
+            .with_context(|| format!("{}/config.toml", cfg.air_run.display()))?,
+    )?;
+    let air = crate::train::init_model(&device, cfg.seed, air_cfg.backbone_kind()?)
         .try_load_file(cfg.air_run.join("checkpoint/model.bpk"))
         .map_err(|e| anyhow::anyhow!("loading the AIR checkpoint of {}: {e:?}", cfg.air_run.display()))?;
     let mut model = Air2Net::new(air, &device);
@@ -514,7 +519,7 @@ mod tests {
         let anchors = anchor_set();
         let consts = Constants::new(&anchors);
         let ad = Device::flex().autodiff();
-        let air = crate::train::init_model(&ad, 5);
+        let air = crate::train::init_model(&ad, 5, crate::model::BackboneKind::Small);
         let mut model = Air2Net::new(air, &ad);
         model.visit(&mut TouchParams);
         let mut optim = AdamWConfig::new().init();

@@ -12,7 +12,7 @@
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, sigmoid, silu};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use air2::anchors::{AnchorSet, K};
@@ -31,40 +31,214 @@ pub const HEAD: usize = 128;
 /// Values per anchor of the regression output: 2 axes x 8 control points.
 pub const CONTROLS: usize = 2 * NUM_CONTROL_POINTS;
 
+/// EfficientNet-style MBConv stages: (out channels, stride, expansion).
+pub const EFFICIENT_BLOCKS: [(usize, usize, usize); 9] =
+    [(24, 1, 1), (32, 2, 4), (32, 1, 4), (48, 2, 4), (48, 1, 4), (96, 2, 4), (96, 1, 4), (128, 2, 6), (128, 1, 6)];
+/// Channels of the efficient backbone's stem and head convolutions.
+pub const EFFICIENT_STEM: usize = 24;
+pub const EFFICIENT_HEAD: usize = 256;
+
+/// Which backbone a run uses (`backbone` in the config).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackboneKind {
+    /// Five 3x3 stride-2 convolutions with ReLU: trains in minutes on CPU.
+    Small,
+    /// EfficientNet-style: a stride-2 stem, MBConv blocks (1x1 expansion,
+    /// 3x3 depthwise, squeeze-excitation, 1x1 projection, residual where
+    /// shapes allow) with SiLU, a 1x1 head; for GPU-scale runs. No batch
+    /// normalisation (not needed at these depths; keeps export simple).
+    Efficient,
+}
+
+impl BackboneKind {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "small" => Some(Self::Small),
+            "efficient" => Some(Self::Efficient),
+            _ => None,
+        }
+    }
+}
+
+fn conv(cin: usize, cout: usize, k: usize, stride: usize, groups: usize, device: &Device) -> Conv2d {
+    let p = k / 2;
+    Conv2dConfig::new([cin, cout], [k, k])
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+        .with_groups(groups)
+        .init(device)
+}
+
+/// One MBConv block.
+#[derive(Module, Debug)]
+pub struct MbConv {
+    expand: Option<Conv2d>,
+    depthwise: Conv2d,
+    se_reduce: Linear,
+    se_expand: Linear,
+    project: Conv2d,
+}
+
+impl MbConv {
+    fn new(cin: usize, cout: usize, stride: usize, expansion: usize, device: &Device) -> Self {
+        let mid = cin * expansion;
+        Self {
+            expand: (expansion != 1).then(|| conv(cin, mid, 1, 1, 1, device)),
+            depthwise: conv(mid, mid, 3, stride, mid, device),
+            se_reduce: LinearConfig::new(mid, (cin / 4).max(4)).init(device),
+            se_expand: LinearConfig::new((cin / 4).max(4), mid).init(device),
+            project: conv(mid, cout, 1, 1, 1, device),
+        }
+    }
+
+    fn residual(&self) -> bool {
+        let cin = match &self.expand {
+            Some(e) => e.weight.shape()[1],
+            None => self.depthwise.weight.shape()[0],
+        };
+        self.depthwise.stride == [1, 1] && self.project.weight.shape()[0] == cin
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut h = x.clone();
+        if let Some(e) = &self.expand {
+            h = silu(e.forward(h));
+        }
+        h = silu(self.depthwise.forward(h));
+        let [n, c, _, _] = h.dims();
+        let s: Tensor<2> = h.clone().mean_dims(&[2, 3]).reshape([n, c]);
+        let s: Tensor<4> = sigmoid(self.se_expand.forward(silu(self.se_reduce.forward(s)))).reshape([n, c, 1, 1]);
+        let h = self.project.forward(h * s);
+        if self.residual() { h + x } else { h }
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct Backbone {
+    /// Small: all five convolutions. Efficient: stem and head.
     convs: Vec<Conv2d>,
+    /// Efficient only.
+    blocks: Vec<MbConv>,
 }
 
 impl Backbone {
-    pub fn small(device: &Device) -> Self {
-        let mut convs = Vec::new();
-        let mut cin = 3;
-        for &c in &SMALL_CHANNELS {
-            convs.push(
-                Conv2dConfig::new([cin, c], [3, 3])
-                    .with_stride([2, 2])
-                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                    .init(device),
-            );
-            cin = c;
+    pub fn new(kind: BackboneKind, device: &Device) -> Self {
+        match kind {
+            BackboneKind::Small => {
+                let mut convs = Vec::new();
+                let mut cin = 3;
+                for &c in &SMALL_CHANNELS {
+                    convs.push(conv(cin, c, 3, 2, 1, device));
+                    cin = c;
+                }
+                Self { convs, blocks: vec![] }
+            }
+            BackboneKind::Efficient => {
+                let stem = conv(3, EFFICIENT_STEM, 3, 2, 1, device);
+                let mut blocks = Vec::new();
+                let mut cin = EFFICIENT_STEM;
+                for &(c, s, e) in &EFFICIENT_BLOCKS {
+                    blocks.push(MbConv::new(cin, c, s, e, device));
+                    cin = c;
+                }
+                let head = conv(cin, EFFICIENT_HEAD, 1, 1, 1, device);
+                Self { convs: vec![stem, head], blocks }
+            }
         }
-        Self { convs }
+    }
+
+    pub fn kind(&self) -> BackboneKind {
+        if self.blocks.is_empty() { BackboneKind::Small } else { BackboneKind::Efficient }
     }
 
     pub fn out_channels(&self) -> usize {
-        SMALL_CHANNELS[SMALL_CHANNELS.len() - 1]
+        match self.kind() {
+            BackboneKind::Small => SMALL_CHANNELS[SMALL_CHANNELS.len() - 1],
+            BackboneKind::Efficient => EFFICIENT_HEAD,
+        }
     }
 
     /// [N, 3, H, W] -> pooled [N, C].
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let mut x = x;
-        for c in &self.convs {
-            x = relu(c.forward(x));
+        match self.kind() {
+            BackboneKind::Small => {
+                for c in &self.convs {
+                    x = relu(c.forward(x));
+                }
+            }
+            BackboneKind::Efficient => {
+                x = silu(self.convs[0].forward(x));
+                for b in &self.blocks {
+                    x = b.forward(x);
+                }
+                x = silu(self.convs[1].forward(x));
+            }
         }
         let [n, c, _, _] = x.dims();
         x.mean_dims(&[2, 3]).reshape([n, c])
     }
+
+    fn onnx(&self, g: &mut GraphBuilder, image: &str) -> String {
+        let mut x = image.to_string();
+        match self.kind() {
+            BackboneKind::Small => {
+                for c in &self.convs {
+                    x = onnx_conv(g, c, &x);
+                    x = g.relu(&x);
+                }
+            }
+            BackboneKind::Efficient => {
+                x = onnx_conv(g, &self.convs[0], &x);
+                x = onnx_silu(g, &x);
+                for b in &self.blocks {
+                    let input = x.clone();
+                    let mut h = x;
+                    if let Some(e) = &b.expand {
+                        h = onnx_conv(g, e, &h);
+                        h = onnx_silu(g, &h);
+                    }
+                    h = onnx_conv(g, &b.depthwise, &h);
+                    h = onnx_silu(g, &h);
+                    let s = g.global_average_pool(&h);
+                    let s = linear(g, &b.se_reduce, &s);
+                    let s = onnx_silu(g, &s);
+                    let s = linear(g, &b.se_expand, &s);
+                    let s = g.op("Sigmoid", &[&s], vec![]);
+                    let s = g.reshape(&s, &[0, -1, 1, 1]);
+                    let h2 = g.mul(&h, &s);
+                    let mut out = onnx_conv(g, &b.project, &h2);
+                    if b.residual() {
+                        out = g.add(&out, &input);
+                    }
+                    x = out;
+                }
+                x = onnx_conv(g, &self.convs[1], &x);
+                x = onnx_silu(g, &x);
+            }
+        }
+        g.global_average_pool(&x)
+    }
+}
+
+/// A burn `Conv2d` as an ONNX Conv (same weight layout, stride, padding,
+/// groups).
+fn onnx_conv(g: &mut GraphBuilder, c: &Conv2d, x: &str) -> String {
+    let w = c.weight.val();
+    let shape: [usize; 4] = w.dims();
+    let wv = tensor_vec(w);
+    let bv = c.bias.as_ref().map(|b| tensor_vec(b.val()));
+    let pad = match c.padding {
+        PaddingConfig2d::Explicit(t, l, _, _) => [t, l],
+        _ => [c.kernel_size[0] / 2, c.kernel_size[1] / 2],
+    };
+    g.conv2d(x, &wv, bv.as_deref(), shape, c.stride, pad, c.groups)
+}
+
+/// SiLU as x * sigmoid(x) (opset 17 has no Silu).
+fn onnx_silu(g: &mut GraphBuilder, x: &str) -> String {
+    let s = g.op("Sigmoid", &[x], vec![]);
+    g.mul(x, &s)
 }
 
 #[derive(Module, Debug)]
@@ -171,8 +345,8 @@ impl AirNet {
         self.backbone.out_channels()
     }
 
-    pub fn small(device: &Device) -> Self {
-        let backbone = Backbone::small(device);
+    pub fn new(kind: BackboneKind, device: &Device) -> Self {
+        let backbone = Backbone::new(kind, device);
         let shared = LinearConfig::new(backbone.out_channels(), SHARED).init(device);
         Self { backbone, shared, heads: (0..3).map(|_| ExpertHead::new(device)).collect() }
     }
@@ -231,16 +405,7 @@ impl AirNet {
         agent_type: &str,
         c: &Constants,
     ) -> OnnxOutputs {
-        let mut x = image.to_string();
-        for conv in &self.backbone.convs {
-            let w = conv.weight.val();
-            let shape: [usize; 4] = w.dims();
-            let wv = tensor_vec(w);
-            let bv = conv.bias.as_ref().map(|b| tensor_vec(b.val()));
-            x = g.conv2d(&x, &wv, bv.as_deref(), shape, [2, 2], [1, 1], 1);
-            x = g.relu(&x);
-        }
-        let pooled = g.global_average_pool(&x);
+        let pooled = self.backbone.onnx(g, image);
         let shared = linear(g, &self.shared, &pooled);
         let shared = g.relu(&shared);
         let (mut logits, mut controls) = (Vec::new(), Vec::new());
@@ -339,15 +504,24 @@ mod tests {
         a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
     }
 
+    #[test]
+    fn burn_and_onnx_runtime_agree_small() {
+        parity(BackboneKind::Small);
+    }
+
+    #[test]
+    fn burn_and_onnx_runtime_agree_efficient() {
+        parity(BackboneKind::Efficient);
+    }
+
     /// burn's forward pass and ONNX Runtime's on the exported graph agree,
     /// for a model trained a few steps, on random inputs and a real raster.
-    #[test]
-    fn burn_and_onnx_runtime_agree() {
+    fn parity(kind: BackboneKind) {
         let (h, w) = (224, 448);
         let anchors = anchor_set();
         let consts = Constants::new(&anchors);
         let ad = Device::flex().autodiff();
-        let mut model = crate::train::init_model(&ad, 3);
+        let mut model = crate::train::init_model(&ad, 3, kind);
         let mut optim = AdamWConfig::new().init();
         for _ in 0..2 {
             let image = Tensor::<4>::random([2, 3, h, w], Distribution::Uniform(0.0, 1.0), &ad);

@@ -28,7 +28,7 @@ use air2::raster::unit;
 use air2::scene::{AgentType, FUTURE_STEPS};
 
 use crate::examples::Shard;
-use crate::model::{AirNet, AirOutput, Constants};
+use crate::model::{AirNet, AirOutput, BackboneKind, Constants};
 
 /// One run's configuration (TOML), saved into the run folder.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -44,7 +44,7 @@ pub struct TrainConfig {
     pub name: String,
     #[serde(default = "default_version")]
     pub version: String,
-    /// Only `small` so far.
+    /// `small` (CPU) or `efficient` (EfficientNet-style, GPU-scale).
     #[serde(default = "default_backbone")]
     pub backbone: String,
     #[serde(default = "default_steps")]
@@ -64,6 +64,13 @@ pub struct TrainConfig {
     pub seed: u64,
     #[serde(default = "default_checkpoint")]
     pub checkpoint_every: usize,
+}
+
+impl TrainConfig {
+    pub fn backbone_kind(&self) -> anyhow::Result<BackboneKind> {
+        BackboneKind::parse(&self.backbone)
+            .with_context(|| format!("backbone `{}`: expected `small` or `efficient`", self.backbone))
+    }
 }
 
 fn default_name() -> String {
@@ -117,9 +124,9 @@ impl ModuleVisitor for TouchParams {
 }
 
 /// A seeded, fully initialised network.
-pub fn init_model(device: &Device, seed: u64) -> AirNet {
+pub fn init_model(device: &Device, seed: u64, backbone: BackboneKind) -> AirNet {
     device.seed(seed);
-    let m = AirNet::small(device);
+    let m = AirNet::new(backbone, device);
     m.visit(&mut TouchParams);
     m
 }
@@ -202,9 +209,7 @@ pub struct RunState {
 
 /// Trains (or resumes) a run; returns the exported model's path.
 pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
-    if cfg.backbone != "small" {
-        bail!("backbone `{}`: only `small` is implemented so far", cfg.backbone);
-    }
+    let backbone = cfg.backbone_kind()?;
     let out = &cfg.out;
     std::fs::create_dir_all(out.join("checkpoint"))?;
     std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
@@ -234,7 +239,7 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     }
 
     let device = Device::flex().autodiff();
-    let mut model = init_model(&device, cfg.seed);
+    let mut model = init_model(&device, cfg.seed, backbone);
     let mut optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
     let mut start = 0;
     let state_path = out.join("checkpoint/state.json");
@@ -337,7 +342,7 @@ pub fn export_run(run: &Path, path: &Path) -> anyhow::Result<()> {
     let anchors: AnchorSet = serde_json::from_str(&std::fs::read_to_string(&cfg.anchors)?)?;
     let shard = Shard::open(cfg.shards.first().context("no shards in config")?)?;
     let device = Device::flex();
-    let model = init_model(&device, cfg.seed)
+    let model = init_model(&device, cfg.seed, cfg.backbone_kind()?)
         .try_load_file(run.join("checkpoint/model.bpk"))
         .map_err(|e| anyhow::anyhow!("loading {}: {e:?}", run.join("checkpoint/model.bpk").display()))?;
     export(&cfg, &model, &anchors, &shard.meta.raster, path)
