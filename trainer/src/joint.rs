@@ -404,8 +404,63 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     bar.finish_and_clear();
     tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
     crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
-    export(cfg, &model.valid(), &anchors, &raster, raster_mode, &out.join("air2.onnx"))?;
-    Ok(out.join("air2.onnx"))
+    let valid = model.valid();
+    let path = out.join("air2.onnx");
+    export(cfg, &valid, &anchors, &raster, raster_mode, &path)?;
+    let first: Vec<Pair> = by_class.iter().flatten().take(2).copied().collect();
+    let diff = verify_export(&valid, &consts, &std::fs::read(&path)?, &shards, &first)?;
+    tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime joint logits on shard pairs");
+    if diff > 1e-4 {
+        bail!("exported model differs from burn by {diff} (> 1e-4)");
+    }
+    Ok(path)
+}
+
+/// The largest difference between burn's and ONNX Runtime's joint logits
+/// (unmasked cells) on `pairs`.
+fn verify_export(
+    model: &Air2Net,
+    consts: &Constants,
+    onnx: &[u8],
+    shards: &[Shard],
+    pairs: &[Pair],
+) -> anyhow::Result<f32> {
+    use ort::value::Tensor as OrtTensor;
+    if pairs.is_empty() {
+        return Ok(0.0);
+    }
+    let device = Device::flex();
+    let b = pair_batch(shards, pairs, &device);
+    use crate::model::tensor_vec as v;
+    let out = model.forward(
+        b.image.clone(),
+        b.features.clone(),
+        b.agent_type.clone(),
+        b.partner_type.clone(),
+        b.pair_kind.clone(),
+        consts,
+    );
+    let burn_joint = v(out.joint);
+    let n = 2 * pairs.len();
+    let (h, w) = (shards[0].meta.raster.height as usize, shards[0].meta.raster.width as usize);
+    let mut session = air2::runtime::session_from_memory(onnx, &air2::runtime::SessionOptions::default())?;
+    let err = |e: ort::Error| anyhow::anyhow!("ONNX Runtime: {e}");
+    let outputs = session
+        .run(ort::inputs![
+            io::IMAGE => OrtTensor::from_array(([n, 3, h, w], v(b.image))).map_err(err)?,
+            io::FEATURES => OrtTensor::from_array(([n, FEATURE_LEN], v(b.features))).map_err(err)?,
+            io::AGENT_TYPE => OrtTensor::from_array(([n, 3], v(b.agent_type))).map_err(err)?,
+            io::PARTNER_TYPE => OrtTensor::from_array(([n, 3], v(b.partner_type))).map_err(err)?,
+            io::PAIR_KIND => OrtTensor::from_array(([n, PAIR_KINDS], v(b.pair_kind))).map_err(err)?,
+        ])
+        .map_err(err)?;
+    let (_, ort_joint) = outputs[io::JOINT_LOGITS].try_extract_tensor::<f32>().map_err(err)?;
+    Ok(burn_joint
+        .iter()
+        .zip(ort_joint)
+        .filter(|(a, b)| **a > -1e8 && **b > -1e8)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max))
 }
 
 pub fn export(

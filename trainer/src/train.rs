@@ -299,8 +299,16 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     bar.finish_and_clear();
     tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
     crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
-    export(cfg, &model.valid(), &anchors, &raster, &out.join("air.onnx"))?;
-    Ok(out.join("air.onnx"))
+    let valid = model.valid();
+    let path = out.join("air.onnx");
+    export(cfg, &valid, &anchors, &raster, &path)?;
+    // Every export is checked: ONNX Runtime must compute what burn does.
+    let diff = verify_export(&valid, &anchors, &std::fs::read(&path)?, &shards[0])?;
+    tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime on the first shard rows");
+    if diff > 1e-4 {
+        bail!("exported model differs from burn by {diff} (> 1e-4)");
+    }
+    Ok(path)
 }
 
 pub fn checkpoint<M: Module>(model: &M, optim: &ModuleOptimizer, out: &Path, step: usize) -> anyhow::Result<()> {
@@ -332,8 +340,47 @@ pub fn export(
         raster.width as usize,
         &[(METADATA_KEY, meta.to_json())],
     );
-    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(path, &bytes).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+/// The largest difference between burn's and ONNX Runtime's outputs (real
+/// anchors' logits and all trajectories) on the first rows of `shard`.
+pub fn verify_export(model: &AirNet, anchors: &AnchorSet, onnx: &[u8], shard: &Shard) -> anyhow::Result<f32> {
+    use ort::value::Tensor as OrtTensor;
+    let device = Device::flex();
+    let rows: Vec<Row> = (0..shard.meta.rows.min(4)).map(|row| Row { shard: 0, row, anchor: 0 }).collect();
+    if rows.is_empty() {
+        return Ok(0.0);
+    }
+    let b = batch(std::slice::from_ref(shard), &rows, &device);
+    let consts = Constants::new(anchors);
+    let out = model.forward(b.image.clone(), b.features.clone(), b.agent_type.clone(), &consts);
+    let (burn_logits, burn_traj) = (crate::model::tensor_vec(out.logits), crate::model::tensor_vec(out.trajectories));
+    let mut session = air2::runtime::session_from_memory(onnx, &air2::runtime::SessionOptions::default())?;
+    let n = rows.len();
+    let (h, w) = (shard.meta.raster.height as usize, shard.meta.raster.width as usize);
+    let err = |e: ort::Error| anyhow::anyhow!("ONNX Runtime: {e}");
+    let outputs = session
+        .run(ort::inputs![
+            air2::contract::io::IMAGE => OrtTensor::from_array(([n, 3, h, w], crate::model::tensor_vec(b.image))).map_err(err)?,
+            air2::contract::io::FEATURES => OrtTensor::from_array(([n, FEATURE_LEN], crate::model::tensor_vec(b.features))).map_err(err)?,
+            air2::contract::io::AGENT_TYPE => OrtTensor::from_array(([n, 3], crate::model::tensor_vec(b.agent_type))).map_err(err)?,
+        ])
+        .map_err(err)?;
+    let (_, ort_logits) = outputs[air2::contract::io::LOGITS].try_extract_tensor::<f32>().map_err(err)?;
+    let (_, ort_traj) = outputs[air2::contract::io::TRAJECTORIES].try_extract_tensor::<f32>().map_err(err)?;
+    let mut worst = 0f32;
+    for (i, r) in rows.iter().enumerate() {
+        let count = anchors.get(AgentType::PREDICTED[shard.agent_type(r.row)]).map_or(0, |h| h.count());
+        for k in 0..count {
+            worst = worst.max((burn_logits[i * K + k] - ort_logits[i * K + k]).abs());
+        }
+    }
+    for (a, b) in burn_traj.iter().zip(ort_traj) {
+        worst = worst.max((a - b).abs());
+    }
+    Ok(worst)
 }
 
 /// Re-exports a run folder's checkpoint.
