@@ -394,3 +394,57 @@ pub fn export_run(run: &Path, path: &Path) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("loading {}: {e:?}", run.join("checkpoint/model.bpk").display()))?;
     export(&cfg, &model, &anchors, &shard.meta.raster, path)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t<const D: usize>(v: Vec<f32>, shape: [usize; D], d: &Device) -> Tensor<D> {
+        Tensor::from_data(TensorData::new(v, shape), d)
+    }
+
+    /// The AIR loss by hand: invalid steps do not count, and a masked
+    /// (padded) anchor takes no probability.
+    #[test]
+    fn air_loss_ignores_invalid_steps_and_masked_anchors() {
+        let d = Device::flex();
+        // One example; anchors 0 and 1 real, the rest masked.
+        let mut logits = vec![air2::contract::io::MASKED; K];
+        logits[0] = 1.0;
+        logits[1] = 3.0;
+        // Mode 1 is 2 m off in x at every step; the ground truth is valid
+        // at steps 0..5 only.
+        let traj: Vec<f32> =
+            (0..K).flat_map(|m| (0..FUTURE_STEPS).flat_map(move |_| [if m == 1 { 2.0 } else { 0.0 }, 0.0])).collect();
+        let out = AirOutput {
+            logits: t(logits, [1, K], &d),
+            trajectories: t(traj, [1, K, FUTURE_STEPS, 2], &d),
+            shared: Tensor::zeros([1, 1], &d),
+            pooled: Tensor::zeros([1, 1], &d),
+        };
+        let valid: Vec<f32> = (0..FUTURE_STEPS).map(|s| if s < 5 { 1.0 } else { 0.0 }).collect();
+        let b = Batch {
+            image: Tensor::zeros([1, 3, 1, 1], &d),
+            features: Tensor::zeros([1, FEATURE_LEN], &d),
+            agent_type: Tensor::zeros([1, 3], &d),
+            anchor: Tensor::from_data(TensorData::new(vec![1i64], [1]), &d),
+            future: Tensor::zeros([1, FUTURE_STEPS, 2], &d),
+            valid: t(valid, [1, FUTURE_STEPS], &d),
+        };
+        let (total, cls, reg) = air_loss(&out, &b, 60.0);
+        let want_cls = -(3.0f32.exp() / (1.0f32.exp() + 3.0f32.exp())).ln();
+        let want_reg = 0.5 * 5.0 * 4.0;
+        assert!((cls.into_scalar::<f32>() - want_cls).abs() < 1e-5);
+        assert!((reg.into_scalar::<f32>() - want_reg).abs() < 1e-4);
+        assert!((total.into_scalar::<f32>() - (60.0 * want_cls + want_reg)).abs() < 1e-3);
+    }
+
+    #[test]
+    fn learning_rate_warms_up_then_decays() {
+        assert!((learning_rate(1.0, 10, 110, 0) - 0.1).abs() < 1e-12);
+        assert!((learning_rate(1.0, 10, 110, 9) - 1.0).abs() < 1e-12);
+        assert!((learning_rate(1.0, 10, 110, 10) - 1.0).abs() < 1e-12);
+        assert!((learning_rate(1.0, 10, 110, 60) - 0.525).abs() < 1e-9);
+        assert!((learning_rate(1.0, 10, 110, 110) - 0.05).abs() < 1e-12);
+    }
+}
