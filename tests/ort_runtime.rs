@@ -1,92 +1,23 @@
 //! ONNX Runtime works end to end: the pinned library loads, and a model we
-//! write with our own ONNX schema (proto/onnx/onnx.proto) runs and gives the
-//! values computed here independently. This also proves the schema's field
-//! numbers, which the trainer's exporter relies on.
+//! write with our own ONNX schema (proto/onnx/onnx.proto, through
+//! `air2::onnx`) runs and gives the values computed here independently. This
+//! also proves the schema's field numbers, which the trainer's exporter
+//! relies on.
 
-use air2::proto::onnx::{
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto, attribute_proto::AttributeType, tensor_proto::DataType,
-    tensor_shape_proto, type_proto,
-};
+use air2::onnx::{Dim, GraphBuilder, attr_float};
 use air2::runtime::{SessionOptions, session_from_memory};
 use ort::value::Tensor;
-use prost::Message;
-
-fn value_info(name: &str, dims: &[Option<i64>]) -> ValueInfoProto {
-    let dim = dims
-        .iter()
-        .map(|d| tensor_shape_proto::Dimension {
-            value: Some(match d {
-                Some(v) => tensor_shape_proto::dimension::Value::DimValue(*v),
-                None => tensor_shape_proto::dimension::Value::DimParam("batch".into()),
-            }),
-            denotation: None,
-        })
-        .collect();
-    ValueInfoProto {
-        name: Some(name.into()),
-        r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
-                elem_type: Some(DataType::Float as i32),
-                shape: Some(TensorShapeProto { dim }),
-            })),
-            denotation: None,
-        }),
-        doc_string: None,
-    }
-}
-
-fn tensor(name: &str, dims: &[i64], data: &[f32]) -> TensorProto {
-    TensorProto {
-        name: Some(name.into()),
-        dims: dims.to_vec(),
-        data_type: Some(DataType::Float as i32),
-        float_data: data.to_vec(),
-        ..Default::default()
-    }
-}
 
 /// y = relu(alpha * x @ w + b), x: [batch, 3], w: [3, 4], b: [4].
 fn gemm_relu_model(w: &[f32], b: &[f32], alpha: f32) -> Vec<u8> {
-    let gemm = NodeProto {
-        input: vec!["x".into(), "w".into(), "b".into()],
-        output: vec!["h".into()],
-        name: Some("gemm".into()),
-        op_type: Some("Gemm".into()),
-        attribute: vec![AttributeProto {
-            name: Some("alpha".into()),
-            r#type: Some(AttributeType::Float as i32),
-            f: Some(alpha),
-            ..Default::default()
-        }],
-        ..Default::default()
-    };
-    let relu = NodeProto {
-        input: vec!["h".into()],
-        output: vec!["y".into()],
-        name: Some("relu".into()),
-        op_type: Some("Relu".into()),
-        ..Default::default()
-    };
-    ModelProto {
-        ir_version: Some(8),
-        opset_import: vec![OperatorSetIdProto { domain: Some(String::new()), version: Some(17) }],
-        producer_name: Some("air2-test".into()),
-        graph: Some(GraphProto {
-            name: Some("gemm_relu".into()),
-            node: vec![gemm, relu],
-            initializer: vec![tensor("w", &[3, 4], w), tensor("b", &[4], b)],
-            input: vec![value_info("x", &[None, Some(3)])],
-            output: vec![value_info("y", &[None, Some(4)])],
-            ..Default::default()
-        }),
-        metadata_props: vec![StringStringEntryProto {
-            key: Some("air2.contract".into()),
-            value: Some("{\"v\":1}".into()),
-        }],
-        ..Default::default()
-    }
-    .encode_to_vec()
+    let mut g = GraphBuilder::new("gemm_relu");
+    let x = g.input("x", &[Dim::Named("batch"), Dim::Fixed(3)]);
+    let wc = g.constant("w", &[3, 4], w);
+    let bc = g.constant("b", &[4], b);
+    let h = g.op("Gemm", &[&x, &wc, &bc], vec![attr_float("alpha", alpha)]);
+    let y = g.relu(&h);
+    g.output("y", &y, &[Dim::Named("batch"), Dim::Fixed(4)]);
+    g.finish("air2-test", &[("air2.contract", "{\"v\":1}".into())])
 }
 
 #[test]

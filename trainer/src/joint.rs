@@ -186,20 +186,20 @@ pub struct Air2Config {
     pub out: PathBuf,
     #[serde(default = "default_name")]
     pub name: String,
-    #[serde(default = "default_version")]
+    #[serde(default = "crate::train::default_version")]
     pub version: String,
-    #[serde(default = "default_steps")]
+    #[serde(default = "crate::train::default_steps")]
     pub steps: usize,
     /// Pairs per step (each is two rows).
     #[serde(default = "default_batch")]
     pub batch_size: usize,
     #[serde(default = "default_lr")]
     pub learning_rate: f64,
-    #[serde(default = "default_warmup")]
+    #[serde(default = "crate::train::default_warmup")]
     pub warmup_steps: usize,
-    #[serde(default = "default_wd")]
+    #[serde(default = "crate::train::default_wd")]
     pub weight_decay: f32,
-    #[serde(default = "default_w_cls")]
+    #[serde(default = "crate::train::default_w_cls")]
     pub w_cls: f32,
     #[serde(default = "default_one")]
     pub w_reg: f32,
@@ -207,18 +207,12 @@ pub struct Air2Config {
     pub w_m: f32,
     #[serde(default)]
     pub seed: u64,
-    #[serde(default = "default_checkpoint")]
+    #[serde(default = "crate::train::default_checkpoint")]
     pub checkpoint_every: usize,
 }
 
 fn default_name() -> String {
     "air2-joint".into()
-}
-fn default_version() -> String {
-    "0".into()
-}
-fn default_steps() -> usize {
-    200
 }
 fn default_batch() -> usize {
     8
@@ -226,20 +220,8 @@ fn default_batch() -> usize {
 fn default_lr() -> f64 {
     5e-4
 }
-fn default_warmup() -> usize {
-    20
-}
-fn default_wd() -> f32 {
-    1e-4
-}
-fn default_w_cls() -> f32 {
-    60.0
-}
 fn default_one() -> f32 {
     1.0
-}
-fn default_checkpoint() -> usize {
-    50
 }
 
 #[derive(Clone, Copy)]

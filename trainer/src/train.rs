@@ -76,13 +76,13 @@ impl TrainConfig {
 fn default_name() -> String {
     "air2-air".into()
 }
-fn default_version() -> String {
+pub(crate) fn default_version() -> String {
     "0".into()
 }
 fn default_backbone() -> String {
     "small".into()
 }
-fn default_steps() -> usize {
+pub(crate) fn default_steps() -> usize {
     200
 }
 fn default_batch() -> usize {
@@ -91,16 +91,16 @@ fn default_batch() -> usize {
 fn default_lr() -> f64 {
     1e-3
 }
-fn default_warmup() -> usize {
+pub(crate) fn default_warmup() -> usize {
     20
 }
-fn default_wd() -> f32 {
+pub(crate) fn default_wd() -> f32 {
     1e-4
 }
-fn default_w_cls() -> f32 {
+pub(crate) fn default_w_cls() -> f32 {
     60.0
 }
-fn default_checkpoint() -> usize {
+pub(crate) fn default_checkpoint() -> usize {
     50
 }
 

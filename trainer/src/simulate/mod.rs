@@ -141,6 +141,18 @@ fn vehicle_size(rng: &mut ChaCha8Rng) -> (f64, f64) {
     }
 }
 
+/// A pedestrian of random size walking `path` at `v`.
+fn pedestrian(rng: &mut ChaCha8Rng, path: &geometry::Path, v: f64) -> Agent {
+    let (length, width) = (rng.random_range(0.5..0.9), rng.random_range(0.5..0.9));
+    Agent::new(Kind::Pedestrian, length, width, path.clone(), 0.0, v, v)
+}
+
+/// A cyclist of random size riding `route` at `v`.
+fn cyclist(layout: &Layout, route: &Route, rng: &mut ChaCha8Rng, v: f64) -> Agent {
+    let size = (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8));
+    agent_on(layout, route, Kind::Cyclist, size, 0.0, v, v)
+}
+
 fn speed_limit(layout: &Layout, r: &Route) -> f64 {
     layout.map.get(r.pieces[0].0).speed_limit_mph * 0.44704
 }
@@ -218,15 +230,7 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                         }
                     })?;
                     let vc = rng.random_range(3.5..6.5);
-                    let mut b = agent_on(
-                        &layout,
-                        &rb,
-                        Kind::Cyclist,
-                        (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
-                        0.0,
-                        vc,
-                        vc,
-                    );
+                    let mut b = cyclist(&layout, &rb, rng, vc);
                     b.stop_line = None;
                     b
                 }
@@ -255,28 +259,12 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                     let walks: Vec<_> = layout.walks.iter().filter(|w| w.leg == exit_leg).collect();
                     let w = walks[rng.random_range(0..walks.len())].clone();
                     let vp = rng.random_range(1.0..1.6);
-                    Agent::new(
-                        Kind::Pedestrian,
-                        rng.random_range(0.5..0.9),
-                        rng.random_range(0.5..0.9),
-                        w.path.clone(),
-                        0.0,
-                        vp,
-                        vp,
-                    )
+                    pedestrian(rng, &w.path, vp)
                 }
                 _ => {
                     let rb = pick(rng, &|r| r.bike && r.approach == ra.approach)?;
                     let vc = rng.random_range(3.5..6.5);
-                    let mut b = agent_on(
-                        &layout,
-                        &rb,
-                        Kind::Cyclist,
-                        (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
-                        0.0,
-                        vc,
-                        vc,
-                    );
+                    let mut b = cyclist(&layout, &rb, rng, vc);
                     b.stop_line = None;
                     b
                 }
@@ -420,15 +408,7 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                 Kind::Pedestrian if !layout.walks.is_empty() => {
                     let w = &layout.walks[rng.random_range(0..layout.walks.len())];
                     let vp = rng.random_range(0.9..1.6);
-                    let mut a = Agent::new(
-                        Kind::Pedestrian,
-                        rng.random_range(0.5..0.9),
-                        rng.random_range(0.5..0.9),
-                        w.path.clone(),
-                        0.0,
-                        vp,
-                        vp,
-                    );
+                    let mut a = pedestrian(rng, &w.path, vp);
                     a.s = rng.random_range(0.5..5.0);
                     a
                 }
@@ -436,15 +416,7 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                 Kind::Cyclist => {
                     let r = pick(rng, &|r| r.bike).or_else(|| pick(rng, &|r| !r.bike && !r.stop_sign))?;
                     let vc = rng.random_range(3.0..6.0);
-                    let mut a = agent_on(
-                        &layout,
-                        &r,
-                        Kind::Cyclist,
-                        (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
-                        0.0,
-                        vc,
-                        vc,
-                    );
+                    let mut a = cyclist(&layout, &r, rng, vc);
                     a.s = rng.random_range(5.0..r.path.length() * 0.3);
                     a
                 }
@@ -487,15 +459,7 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         Template::PedestrianCrossing => {
             let w = layout.walks[rng.random_range(0..layout.walks.len())].clone();
             let vp = rng.random_range(1.0..1.6);
-            let mut a = Agent::new(
-                Kind::Pedestrian,
-                rng.random_range(0.5..0.9),
-                rng.random_range(0.5..0.9),
-                w.path.clone(),
-                0.0,
-                vp,
-                vp,
-            );
+            let mut a = pedestrian(rng, &w.path, vp);
             let eta = rng.random_range(0.5..3.0);
             let rb = pick(rng, &|r| r.maneuver == Maneuver::Straight)?;
             let sb = speed_limit(&layout, &rb);
@@ -543,30 +507,14 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         } else if r < 0.77 && !layout.walks.is_empty() {
             let w = &layout.walks[rng.random_range(0..layout.walks.len())];
             let vp = rng.random_range(0.9..1.6);
-            let mut b = Agent::new(
-                Kind::Pedestrian,
-                rng.random_range(0.5..0.9),
-                rng.random_range(0.5..0.9),
-                w.path.clone(),
-                0.0,
-                vp,
-                vp,
-            );
+            let mut b = pedestrian(rng, &w.path, vp);
             b.s = rng.random_range(0.5..w.crossing.0);
             b.parked = rng.random_bool(0.3);
             b
         } else if r < 0.87 {
             let route = pick(rng, &|r| r.bike).or_else(|| pick(rng, &|r| !r.bike))?;
             let vc = rng.random_range(3.0..6.0);
-            let mut b = agent_on(
-                &layout,
-                &route,
-                Kind::Cyclist,
-                (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)),
-                0.0,
-                vc,
-                vc,
-            );
+            let mut b = cyclist(&layout, &route, rng, vc);
             b.s = rng.random_range(5.0..route.path.length() * 0.6);
             b
         } else if !layout.parking.is_empty() {
