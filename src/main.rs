@@ -56,9 +56,14 @@ struct RenderArgs {
     agents: Vec<i64>,
     #[arg(long, value_enum, default_value = "base")]
     mode: Mode,
-    /// Where the partner's future comes from in rerasterized mode.
+    /// Where the partner's future comes from in rerasterized mode (ignored
+    /// when --air is given).
     #[arg(long, value_enum, default_value = "constant-velocity")]
     overlay_from: OverlayFrom,
+    /// An exported AIR model: in rerasterized mode the partner's future is
+    /// its top-1 prediction, as AIR² sees it.
+    #[arg(long)]
+    air: Option<PathBuf>,
     /// Output directory (created if missing).
     #[arg(long, default_value = "out")]
     out: PathBuf,
@@ -66,7 +71,9 @@ struct RenderArgs {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,ort=warn".into()),
+        )
         .init();
     match Cli::parse().command {
         Command::Render(args) => render(args),
@@ -87,7 +94,18 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
     if agents.is_empty() {
         bail!("no agents to render: pass --agents (the scenario has no objects_of_interest)");
     }
-    let rasterizer = Rasterizer::new(RasterConfig::default())?;
+    let mut air = match &args.air {
+        Some(p) => Some(air2::inference::AirModel::load(
+            &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+            &air2::runtime::SessionOptions::default(),
+        )?),
+        None => None,
+    };
+    // A model brings the raster config it was trained with.
+    let rasterizer = match &air {
+        Some(m) => m.rasterizer().clone(),
+        None => Rasterizer::new(RasterConfig::default())?,
+    };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     for (k, &agent) in agents.iter().enumerate() {
         let partner = (agents.len() == 2).then(|| agents[1 - k]);
@@ -96,9 +114,10 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
             Mode::Green => rasterizer.render(&scene, agent, partner)?,
             Mode::Rerasterized => {
                 let partner = partner.expect("a pair was resolved");
-                let future = match args.overlay_from {
-                    OverlayFrom::ConstantVelocity => scene.current_state(partner).constant_velocity_future(),
-                    OverlayFrom::GroundTruth => {
+                let future = match (&mut air, args.overlay_from) {
+                    (Some(model), _) => model.predict(&scene, &[partner])?.remove(0).trajectories.remove(0),
+                    (None, OverlayFrom::ConstantVelocity) => scene.current_state(partner).constant_velocity_future(),
+                    (None, OverlayFrom::GroundTruth) => {
                         let f = scene.future(partner);
                         if f.len() < air2::scene::FUTURE_STEPS || f.iter().any(|s| !s.valid) {
                             bail!(

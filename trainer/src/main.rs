@@ -125,7 +125,12 @@ struct SimulateArgs {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt().with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,ort=warn".into()),
+        )
+        .init();
     match Cli::parse().command {
         Command::Inspect { scenarios } => inspect(&scenarios),
         Command::Simulate(args) => simulate(&args),
