@@ -196,9 +196,7 @@ pub fn write_shard(
         .iter()
         .map(|(name, _)| File::create(out.join(name)).map(BufWriter::new))
         .collect::<Result<_, _>>()?;
-    let bar = indicatif::ProgressBar::new(inputs.len() as u64).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} files  {per_sec}  ETA {eta}  {msg}").unwrap(),
-    );
+    let bar = crate::train::progress(inputs.len() as u64, "files");
     let mut meta = ShardMeta {
         kind,
         rows: 0,

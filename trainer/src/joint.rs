@@ -32,7 +32,7 @@ use air2::scene::{AgentType, FUTURE_STEPS};
 
 use crate::examples::{Shard, ShardKind};
 use crate::model::{AirNet, AirOutput, Constants, SHARED, linear, onnx_select};
-use crate::train::{RunState, TouchParams, checkpoint, learning_rate, masked_sq_error, pick_mode};
+use crate::train::{TouchParams, checkpoint, learning_rate, masked_sq_error, pick_mode, progress, resume_from};
 
 /// Width of the joint head's hidden layer (the paper's 300).
 pub const JOINT_HIDDEN: usize = 300;
@@ -321,19 +321,10 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     let air = crate::train::init_model(&device, cfg.seed, air_cfg.backbone_kind()?)
         .try_load_file(cfg.air_run.join("checkpoint/model.bpk"))
         .map_err(|e| anyhow::anyhow!("loading the AIR checkpoint of {}: {e:?}", cfg.air_run.display()))?;
-    let mut model = Air2Net::new(air, &device);
+    let model = Air2Net::new(air, &device);
     model.visit(&mut TouchParams);
-    let mut optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
-    let mut start = 0;
-    let state_path = out.join("checkpoint/state.json");
-    if resume && state_path.is_file() {
-        let state: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
-        model = model
-            .try_load_file(out.join("checkpoint/model.bpk"))
-            .map_err(|e| anyhow::anyhow!("loading the checkpoint: {e:?}"))?;
-        optim = optim.load(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
-        start = state.step;
-    }
+    let optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
+    let (mut model, mut optim, start) = resume_from(out, model, optim, resume)?;
     let weights = Weights { w_cls: cfg.w_cls, w_reg: cfg.w_reg, w_m: cfg.w_m };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0a1e2);
     let draw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Pair> {
@@ -348,9 +339,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
         draw(&mut rng);
     }
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("log.jsonl"))?;
-    let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").unwrap(),
-    );
+    let bar = progress(cfg.steps as u64, "steps");
     bar.set_position(start as u64);
     let started = Instant::now();
     for step in start..cfg.steps {

@@ -226,9 +226,7 @@ fn simulate(args: &SimulateArgs) -> anyhow::Result<()> {
         )),
         None => None,
     };
-    let bar = indicatif::ProgressBar::new(args.scenarios).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios  {per_sec}  ETA {eta}").unwrap(),
-    );
+    let bar = train::progress(args.scenarios, "scenarios");
     let started = Instant::now();
     let mut summaries = Vec::with_capacity(args.scenarios as usize);
     for i in 0..args.scenarios {

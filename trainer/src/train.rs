@@ -239,19 +239,9 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     }
 
     let device = Device::flex().autodiff();
-    let mut model = init_model(&device, cfg.seed, backbone);
-    let mut optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
-    let mut start = 0;
-    let state_path = out.join("checkpoint/state.json");
-    if resume && state_path.is_file() {
-        let state: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
-        model = model
-            .try_load_file(out.join("checkpoint/model.bpk"))
-            .map_err(|e| anyhow::anyhow!("loading the checkpoint: {e:?}"))?;
-        optim = optim.load(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
-        start = state.step;
-        tracing::info!(step = start, "resumed");
-    }
+    let model = init_model(&device, cfg.seed, backbone);
+    let optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
+    let (mut model, mut optim, start) = resume_from(out, model, optim, resume)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
     // Advance the sampler as if the skipped steps had run, so a resumed run
     // sees the batches an uninterrupted one would.
@@ -267,9 +257,7 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
         draw(&mut rng);
     }
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("log.jsonl"))?;
-    let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").unwrap(),
-    );
+    let bar = progress(cfg.steps as u64, "steps");
     bar.set_position(start as u64);
     let started = Instant::now();
     for step in start..cfg.steps {
@@ -309,6 +297,37 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
         bail!("exported model differs from burn by {diff} (> 1e-4)");
     }
     Ok(path)
+}
+
+/// A progress bar with rate and ETA, counting `unit`.
+pub fn progress(len: u64, unit: &str) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(len).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {unit}  {{per_sec}}  ETA {{eta}}  {{msg}}"
+        ))
+        .expect("a valid template"),
+    )
+}
+
+/// With `resume` and a checkpoint in the run folder `out`, loads the model,
+/// the optimizer state and the step to continue from; otherwise starts at 0.
+pub fn resume_from<M: Module>(
+    out: &Path,
+    model: M,
+    optim: ModuleOptimizer,
+    resume: bool,
+) -> anyhow::Result<(M, ModuleOptimizer, usize)> {
+    let state_path = out.join("checkpoint/state.json");
+    if !(resume && state_path.is_file()) {
+        return Ok((model, optim, 0));
+    }
+    let state: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
+    let model = model
+        .try_load_file(out.join("checkpoint/model.bpk"))
+        .map_err(|e| anyhow::anyhow!("loading the checkpoint: {e:?}"))?;
+    let optim = optim.load(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+    tracing::info!(step = state.step, "resumed");
+    Ok((model, optim, state.step))
 }
 
 pub fn checkpoint<M: Module>(model: &M, optim: &ModuleOptimizer, out: &Path, step: usize) -> anyhow::Result<()> {
