@@ -1,0 +1,433 @@
+//! Running exported AIR and AIR² models on scenes.
+//!
+//! Split in three so the service can batch across requests and the trainer
+//! and evaluation can call the same code directly:
+//! - pre-processing ([`AirSpec::rows`], [`JointSpec::rows`]): raster,
+//!   features and one-hot types for one request's images, as [`Rows`];
+//! - a [`Backend`] ([`OrtBackend`]) that runs any batch of rows;
+//! - decoding ([`AirSpec::decode`], [`JointSpec::decode`]): masked softmax,
+//!   the joint grid of DESIGN §6, agent frame to world.
+//!
+//! [`AirModel`] and [`JointModel`] chain the three for one scene at a time.
+//! Everything a spec needs comes from the model's metadata (the contract),
+//! never from configuration.
+
+mod batch;
+
+pub use batch::{Backend, OrtBackend, Outputs, Rows};
+
+use crate::contract::{ContractError, METADATA_KEY, ModelKind, ModelMetadata, RasterMode};
+use crate::features::{FeatureError, agent_features};
+use crate::frame::{AgentFrame, PAIR_KINDS, pair_kind, type_one_hot};
+use crate::raster::{Raster, RasterError, Rasterizer};
+use crate::runtime::{RuntimeError, SessionOptions, session_from_memory};
+use crate::scene::{FUTURE_STEPS, Scene};
+
+#[derive(Debug, thiserror::Error)]
+pub enum InferenceError {
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    #[error(transparent)]
+    Contract(#[from] ContractError),
+    #[error("expected an {expected:?} model, the file holds {got:?}")]
+    Kind { expected: ModelKind, got: ModelKind },
+    #[error(transparent)]
+    Raster(#[from] RasterError),
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    #[error("agent {0} is not of a predicted type")]
+    NotPredicted(i64),
+    #[error("ONNX Runtime: {0}")]
+    Run(String),
+}
+
+/// One agent's marginal prediction, most likely mode first.
+#[derive(Clone, Debug)]
+pub struct Marginal {
+    /// Softmax probability per real anchor, sorted descending.
+    pub probabilities: Vec<f32>,
+    /// Anchor index of each mode (same order).
+    pub anchors: Vec<usize>,
+    /// World-frame trajectories, 80 points each (same order).
+    pub trajectories: Vec<Vec<[f64; 2]>>,
+}
+
+/// One joint outcome of a pair, most likely first.
+#[derive(Clone, Debug)]
+pub struct JointMode {
+    /// Probability under the softmax over all real anchor pairs.
+    pub confidence: f32,
+    /// Anchor of each agent.
+    pub anchors: [usize; 2],
+    /// World-frame trajectory of each agent, 80 points.
+    pub trajectories: [Vec<[f64; 2]>; 2],
+}
+
+#[derive(Clone, Debug)]
+pub struct JointPrediction {
+    pub modes: Vec<JointMode>,
+    /// Each agent's marginal modes (from the joint model's own marginal head).
+    pub marginals: [Marginal; 2],
+}
+
+/// Softmax over the first `n` logits, descending with their indices.
+pub fn ranked_softmax(logits: &[f32], n: usize) -> Vec<(usize, f32)> {
+    let mut out: Vec<(usize, f32)> = softmax(&logits[..n.min(logits.len())]).into_iter().enumerate().collect();
+    out.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    out
+}
+
+fn softmax(v: &[f32]) -> Vec<f32> {
+    let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = v.iter().map(|l| (l - m).exp()).collect();
+    let z: f32 = e.iter().sum();
+    e.iter().map(|x| x / z).collect()
+}
+
+/// The joint grid of a pair (DESIGN §6): agent 1's grid transposed and
+/// averaged with agent 0's, over the `n0 x n1` real cells, softmaxed;
+/// returns (probability, i, j) for every cell, most likely first.
+pub fn joint_grid(j0: &[f32], j1: &[f32], k: usize, n0: usize, n1: usize) -> Vec<(f32, usize, usize)> {
+    let mut cells = joint_probabilities(j0, j1, k, n0, n1);
+    cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+    cells
+}
+
+/// [`joint_grid`] in row-major cell order (unsorted).
+fn joint_probabilities(j0: &[f32], j1: &[f32], k: usize, n0: usize, n1: usize) -> Vec<(f32, usize, usize)> {
+    let mut cells: Vec<(f32, usize, usize)> = Vec::with_capacity(n0 * n1);
+    for i in 0..n0 {
+        for j in 0..n1 {
+            cells.push(((j0[i * k + j] + j1[j * k + i]) / 2.0, i, j));
+        }
+    }
+    let p = softmax(&cells.iter().map(|c| c.0).collect::<Vec<_>>());
+    for (c, p) in cells.iter_mut().zip(p) {
+        c.0 = p;
+    }
+    cells
+}
+
+/// Reads an exported model's contract and opens its session.
+pub fn load_backend(
+    bytes: &[u8],
+    expected: ModelKind,
+    opts: &SessionOptions,
+) -> Result<(ModelMetadata, OrtBackend), InferenceError> {
+    let session = session_from_memory(bytes, opts)?;
+    let json = session.metadata().map_err(|e| InferenceError::Run(e.to_string()))?.custom(METADATA_KEY);
+    let metadata = ModelMetadata::from_json(json.as_deref())?;
+    if metadata.kind != expected {
+        return Err(InferenceError::Kind { expected, got: metadata.kind });
+    }
+    Ok((metadata, OrtBackend::new(session, expected)))
+}
+
+fn world_trajectory(frame: &AgentFrame, flat: &[f32]) -> Vec<[f64; 2]> {
+    (0..FUTURE_STEPS).map(|t| frame.to_world([flat[2 * t], flat[2 * t + 1]])).collect()
+}
+
+fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
+    let agent = &scene.agents[a];
+    type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
+}
+
+/// Pre- and post-processing of an AIR (marginal) model, from its contract.
+pub struct AirSpec {
+    pub metadata: ModelMetadata,
+    rasterizer: Rasterizer,
+}
+
+impl AirSpec {
+    pub fn new(metadata: ModelMetadata) -> Result<Self, InferenceError> {
+        if metadata.kind != ModelKind::Air {
+            return Err(InferenceError::Kind { expected: ModelKind::Air, got: metadata.kind });
+        }
+        let rasterizer = Rasterizer::new(metadata.raster.clone())?;
+        Ok(Self { metadata, rasterizer })
+    }
+
+    pub fn rasterizer(&self) -> &Rasterizer {
+        &self.rasterizer
+    }
+
+    /// The rows of `agents`' base images, and the images themselves (the
+    /// re-rasterized AIR² input draws on top of them).
+    pub fn rows(&self, scene: &Scene, agents: &[usize]) -> Result<(Rows, Vec<Raster>), InferenceError> {
+        let c = self.rasterizer.config();
+        let mut rows = Rows::new(c.height as usize, c.width as usize);
+        rows.image = vec![0f32; agents.len() * rows.chw];
+        let mut images = Vec::with_capacity(agents.len());
+        for (k, &a) in agents.iter().enumerate() {
+            let t = one_hot(scene, a)?;
+            let img = self.rasterizer.render(scene, a, None)?;
+            img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
+            images.push(img);
+            rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
+            rows.agent_type.extend_from_slice(&t);
+        }
+        rows.n = agents.len();
+        Ok((rows, images))
+    }
+
+    /// Decodes `out` (the rows of `agents`, in order).
+    pub fn decode(&self, scene: &Scene, agents: &[usize], out: &Outputs) -> Vec<Marginal> {
+        agents
+            .iter()
+            .enumerate()
+            .map(|(row, &a)| {
+                let frame = AgentFrame::new(&scene.current_state(a));
+                let count = self.metadata.anchors.get(scene.agents[a].agent_type).map_or(0, |h| h.count());
+                let ranked = ranked_softmax(out.row_logits(row), count);
+                Marginal {
+                    probabilities: ranked.iter().map(|r| r.1).collect(),
+                    anchors: ranked.iter().map(|r| r.0).collect(),
+                    trajectories: ranked
+                        .iter()
+                        .map(|&(m, _)| world_trajectory(&frame, out.row_trajectory(row, m)))
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+}
+
+/// Pre- and post-processing of an AIR² (joint) model, from its contract.
+pub struct JointSpec {
+    pub metadata: ModelMetadata,
+    rasterizer: Rasterizer,
+}
+
+impl JointSpec {
+    pub fn new(metadata: ModelMetadata) -> Result<Self, InferenceError> {
+        if metadata.kind != ModelKind::Air2 {
+            return Err(InferenceError::Kind { expected: ModelKind::Air2, got: metadata.kind });
+        }
+        let rasterizer = Rasterizer::new(metadata.raster.clone())?;
+        Ok(Self { metadata, rasterizer })
+    }
+
+    pub fn raster_mode(&self) -> RasterMode {
+        self.metadata.raster_mode.unwrap_or(RasterMode::Green)
+    }
+
+    /// Checks that `air` can draw the partners of this model's inputs.
+    pub fn check_air(&self, air: Option<&AirSpec>) -> Result<(), InferenceError> {
+        if self.raster_mode() != RasterMode::Rerasterized {
+            return Ok(());
+        }
+        let mismatch = |m: &str| Err(InferenceError::Contract(ContractError::Mismatch(m.into())));
+        match air {
+            None => mismatch("a re-rasterized AIR² model needs its AIR model to draw partners"),
+            Some(a) if a.metadata.raster != self.metadata.raster => {
+                mismatch("the AIR and AIR² models were trained with different raster configs")
+            }
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// Checks that `other` can be averaged with this model (an ensemble):
+    /// same raster, raster mode and anchors, so anchor i means the same.
+    pub fn check_ensemble(&self, other: &ModelMetadata) -> Result<(), InferenceError> {
+        let m = &self.metadata;
+        if other.raster != m.raster || other.raster_mode != m.raster_mode || other.anchors != m.anchors {
+            return Err(InferenceError::Contract(ContractError::Mismatch(format!(
+                "ensemble member {} {} differs from {} {} in raster config, raster mode or anchors",
+                other.name, other.version, m.name, m.version
+            ))));
+        }
+        Ok(())
+    }
+
+    /// The two rows of `pair` (agent 0's image first). Green mode draws the
+    /// partner green; re-rasterized mode draws `overlay[k]`, the partner's
+    /// predicted future, on `bases[k]`, agent k's base image.
+    pub fn rows(
+        &self,
+        scene: &Scene,
+        pair: [usize; 2],
+        rerasterized: Option<(&[Raster], [&[[f64; 2]]; 2])>,
+    ) -> Result<Rows, InferenceError> {
+        let c = self.rasterizer.config();
+        let mut rows = Rows::new(c.height as usize, c.width as usize);
+        rows.image = vec![0f32; 2 * rows.chw];
+        for k in 0..2 {
+            let (a, b) = (pair[k], pair[1 - k]);
+            let img = match rerasterized {
+                Some((bases, futures)) => self.rasterizer.overlay(&bases[k], scene, a, futures[1 - k])?,
+                None => self.rasterizer.render(scene, a, Some(b))?,
+            };
+            img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
+            rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
+            rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
+            rows.partner_type.extend_from_slice(&one_hot(scene, b)?);
+            let mut pk = [0f32; PAIR_KINDS];
+            pk[pair_kind(scene, a, b)] = 1.0;
+            rows.pair_kind.extend_from_slice(&pk);
+        }
+        rows.n = 2;
+        Ok(rows)
+    }
+
+    /// Decodes the outputs of one or more models (an ensemble: joint and
+    /// marginal probabilities and each anchor's trajectory are averaged over
+    /// the models) for `pair`, keeping the `num_modes` best joint modes.
+    pub fn decode(&self, scene: &Scene, pair: [usize; 2], outs: &[Outputs], num_modes: usize) -> JointPrediction {
+        let k_all = self.metadata.num_anchors;
+        let counts = pair.map(|a| self.metadata.anchors.get(scene.agents[a].agent_type).map_or(0, |h| h.count()));
+        let frames = pair.map(|a| AgentFrame::new(&scene.current_state(a)));
+        let m = outs.len() as f32;
+        // Mean over models of each anchor's agent-frame trajectory.
+        let mean_traj = |row: usize, anchor: usize| -> Vec<[f64; 2]> {
+            let mut acc = vec![0f32; FUTURE_STEPS * 2];
+            for o in outs {
+                for (s, v) in acc.iter_mut().zip(o.row_trajectory(row, anchor)) {
+                    *s += v / m;
+                }
+            }
+            world_trajectory(&frames[row], &acc)
+        };
+        let mut cells = vec![(0f32, 0usize, 0usize); counts[0] * counts[1]];
+        for o in outs {
+            for (acc, c) in
+                cells.iter_mut().zip(joint_probabilities(o.row_joint(0), o.row_joint(1), k_all, counts[0], counts[1]))
+            {
+                *acc = (acc.0 + c.0 / m, c.1, c.2);
+            }
+        }
+        cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+        let modes = cells
+            .iter()
+            .take(num_modes)
+            .map(|&(p, i, j)| JointMode {
+                confidence: p,
+                anchors: [i, j],
+                trajectories: [mean_traj(0, i), mean_traj(1, j)],
+            })
+            .collect();
+        let marginal = |row: usize| {
+            let mut p = vec![0f32; counts[row]];
+            for o in outs {
+                for (acc, v) in p.iter_mut().zip(softmax(&o.row_logits(row)[..counts[row]])) {
+                    *acc += v / m;
+                }
+            }
+            let mut ranked: Vec<(usize, f32)> = p.into_iter().enumerate().collect();
+            ranked.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+            Marginal {
+                probabilities: ranked.iter().map(|r| r.1).collect(),
+                anchors: ranked.iter().map(|r| r.0).collect(),
+                trajectories: ranked.iter().map(|r| mean_traj(row, r.0)).collect(),
+            }
+        };
+        JointPrediction { modes, marginals: [marginal(0), marginal(1)] }
+    }
+}
+
+/// An exported AIR model with its session: [`AirSpec`] + [`OrtBackend`].
+pub struct AirModel {
+    pub spec: AirSpec,
+    backend: OrtBackend,
+    pub metadata: ModelMetadata,
+}
+
+impl AirModel {
+    pub fn load(bytes: &[u8], opts: &SessionOptions) -> Result<Self, InferenceError> {
+        let (metadata, backend) = load_backend(bytes, ModelKind::Air, opts)?;
+        Ok(Self { spec: AirSpec::new(metadata.clone())?, backend, metadata })
+    }
+
+    /// Predicts `agents` of `scene` in one batch.
+    pub fn predict(&mut self, scene: &Scene, agents: &[usize]) -> Result<Vec<Marginal>, InferenceError> {
+        self.predict_keeping_images(scene, agents).map(|(m, _)| m)
+    }
+
+    fn predict_keeping_images(
+        &mut self,
+        scene: &Scene,
+        agents: &[usize],
+    ) -> Result<(Vec<Marginal>, Vec<Raster>), InferenceError> {
+        let (rows, images) = self.spec.rows(scene, agents)?;
+        let out = self.backend.run(&rows)?;
+        Ok((self.spec.decode(scene, agents, &out), images))
+    }
+
+    pub fn rasterizer(&self) -> &Rasterizer {
+        self.spec.rasterizer()
+    }
+}
+
+/// AIR² as the service runs it (DESIGN §8): in green mode one joint pass;
+/// in re-rasterized mode an AIR pass first, whose top-1 futures are drawn
+/// into each other's images.
+pub struct JointModel {
+    pub spec: JointSpec,
+    backend: OrtBackend,
+    pub metadata: ModelMetadata,
+    /// The marginal model that draws partners in re-rasterized mode.
+    air: Option<AirModel>,
+}
+
+impl JointModel {
+    pub fn load(bytes: &[u8], air: Option<AirModel>, opts: &SessionOptions) -> Result<Self, InferenceError> {
+        let (metadata, backend) = load_backend(bytes, ModelKind::Air2, opts)?;
+        let spec = JointSpec::new(metadata.clone())?;
+        spec.check_air(air.as_ref().map(|a| &a.spec))?;
+        Ok(Self { spec, backend, metadata, air })
+    }
+
+    /// The joint future of `pair`, up to `num_modes` modes.
+    pub fn predict(
+        &mut self,
+        scene: &Scene,
+        pair: [usize; 2],
+        num_modes: usize,
+    ) -> Result<JointPrediction, InferenceError> {
+        let rows = match (&mut self.air, self.spec.raster_mode()) {
+            (Some(air), RasterMode::Rerasterized) => {
+                let (m, bases) = air.predict_keeping_images(scene, &pair)?;
+                let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
+                self.spec.rows(scene, pair, Some((&bases, futures)))?
+            }
+            _ => self.spec.rows(scene, pair, None)?,
+        };
+        let out = self.backend.run(&rows)?;
+        Ok(self.spec.decode(scene, pair, &[out], num_modes))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranked_softmax_ignores_padding_and_sorts() {
+        let r = ranked_softmax(&[0.0, 2.0, 1.0, 100.0], 3);
+        assert_eq!(r.iter().map(|x| x.0).collect::<Vec<_>>(), [1, 2, 0]);
+        let s: f32 = r.iter().map(|x| x.1).sum();
+        assert!((s - 1.0).abs() < 1e-6);
+        assert!(r[0].1 > r[1].1 && r[1].1 > r[2].1);
+    }
+
+    #[test]
+    fn opposite_joint_grids_average_to_even_odds() {
+        // Two "models" over a 1 x 2 grid with opposite preferences: their
+        // ensemble's probabilities (the mean) are even.
+        let k = crate::anchors::K;
+        let mk = |bias: f32| {
+            let mut o = Outputs {
+                n: 2,
+                logits: vec![0.0; 2 * k],
+                trajectories: vec![bias; 2 * k * FUTURE_STEPS * 2],
+                joint_logits: vec![0.0; 2 * k * k],
+            };
+            o.joint_logits[1] = bias; // agent 0's (0, 1)
+            o
+        };
+        let (a, b) = (mk(2.0), mk(-2.0));
+        let pa = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2);
+        let pb = joint_probabilities(b.row_joint(0), b.row_joint(1), k, 1, 2);
+        assert!(pa[1].0 > 0.6 && pb[1].0 < 0.4);
+        assert!(((pa[1].0 + pb[1].0) / 2.0 - 0.5).abs() < 1e-6);
+    }
+}
