@@ -21,5 +21,6 @@ pub mod proto;
 pub mod raster;
 pub mod runtime;
 pub mod scene;
+pub mod service;
 pub mod spline;
 pub mod tfrecord;

@@ -1,6 +1,7 @@
-//! The `air2` binary. Until the gRPC service lands, its one job is `render`:
-//! drawing the network's input images of a recorded scenario, for people to
-//! check the rasterizer's conventions.
+//! The `air2` binary: `serve` runs the gRPC service (the default command of
+//! the container), `health` checks a running one (the container's
+//! HEALTHCHECK), `render` draws the network's input images of a recorded
+//! scenario, for people to check the rasterizer's conventions.
 
 use std::path::PathBuf;
 
@@ -9,6 +10,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use air2::raster::{RasterConfig, Rasterizer};
 use air2::scene::{Limits, Scene};
+use air2::service::config::LoggingConfig;
+use air2::service::telemetry::init_logging;
+use air2::service::{Config, ModelSources, check_health};
 use air2::tfrecord::RecordReader;
 
 #[derive(Parser)]
@@ -20,8 +24,40 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the gRPC service (air2.v1.PredictionService, health, reflection)
+    /// and its Prometheus metrics endpoint.
+    Serve(ServeArgs),
+    /// Check a running server's grpc.health.v1: exits 0 only if SERVING.
+    Health(HealthArgs),
     /// Write the network input images of agents of a WOMD scenario as PNG.
     Render(RenderArgs),
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Configuration file (TOML); see the README for every key. Environment
+    /// variables `AIR2__SECTION__KEY` override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// gRPC listen address (overrides server.addr).
+    #[arg(long)]
+    addr: Option<std::net::SocketAddr>,
+    /// Metrics listen address (overrides server.metrics_addr).
+    #[arg(long)]
+    metrics_addr: Option<std::net::SocketAddr>,
+}
+
+#[derive(clap::Args)]
+struct HealthArgs {
+    /// Server address, HOST:PORT.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    addr: String,
+    /// Service to check; empty = the whole server.
+    #[arg(long, default_value = "")]
+    service: String,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 3.0)]
+    timeout: f64,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -70,14 +106,46 @@ struct RenderArgs {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,ort=warn".into()),
-        )
-        .init();
     match Cli::parse().command {
-        Command::Render(args) => render(args),
+        Command::Serve(args) => serve(args),
+        Command::Health(args) => health(args),
+        Command::Render(args) => {
+            init_logging(&LoggingConfig::default());
+            render(args)
+        }
     }
+}
+
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let mut cfg = Config::load(args.config.as_deref())?;
+    if let Some(a) = args.addr {
+        cfg.server.addr = a;
+    }
+    if let Some(a) = args.metrics_addr {
+        cfg.server.metrics_addr = a;
+    }
+    init_logging(&cfg.logging);
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async {
+        let sources = ModelSources::from_config(&cfg)?;
+        let (grpc, metrics) = air2::service::server::bind(&cfg).await?;
+        tracing::info!(grpc = %cfg.server.addr, metrics = %cfg.server.metrics_addr, "air2 starting");
+        air2::service::serve(cfg, grpc, Some(metrics), sources, air2::service::shutdown_signal()).await
+    })?;
+    Ok(())
+}
+
+fn health(args: HealthArgs) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let addr = if args.addr.contains("://") { args.addr.clone() } else { format!("http://{}", args.addr) };
+    let status = runtime
+        .block_on(check_health(&addr, &args.service, std::time::Duration::from_secs_f64(args.timeout)))
+        .map_err(anyhow::Error::msg)?;
+    println!("{status:?}");
+    if status != tonic_health::ServingStatus::Serving {
+        std::process::exit(1);
+    }
+    Ok(())
 }
 
 fn render(args: RenderArgs) -> anyhow::Result<()> {

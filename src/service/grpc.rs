@@ -1,0 +1,176 @@
+//! The gRPC front: `air2.v1.PredictionService` on top of the [`Pipeline`].
+//! It owns what is about the wire, not the work: the client's deadline
+//! (`grpc-timeout`), readiness, mapping errors to status codes, a tracing
+//! span and the request metrics per call.
+
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use tonic::{Code, Request, Response, Status};
+use tracing::Instrument;
+
+use crate::proto::air2::v1 as api;
+use crate::proto::air2::v1::prediction_service_server::PredictionService;
+
+use super::pipeline::{Pipeline, PipelineError};
+use super::telemetry;
+
+/// Answered just before the client's deadline, so the client reads
+/// DEADLINE_EXCEEDED from us rather than its transport giving up first.
+const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
+
+/// What the front shares with the server task: the pipeline once the
+/// models are loaded.
+#[derive(Default)]
+pub struct State {
+    pub pipeline: OnceLock<Arc<Pipeline>>,
+    /// Prediction calls being handled (the drain waits for these, not for
+    /// long-lived streams such as health watchers).
+    pub active: AtomicUsize,
+}
+
+struct Active<'a>(&'a AtomicUsize);
+
+impl Drop for Active<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+pub struct Service {
+    state: Arc<State>,
+    next_id: AtomicU64,
+}
+
+impl Service {
+    pub fn new(state: Arc<State>) -> Self {
+        Self { state, next_id: AtomicU64::new(1) }
+    }
+
+    async fn call<Req, Resp, F, Fut>(
+        &self,
+        method: &'static str,
+        request: Request<Req>,
+        f: F,
+    ) -> Result<Response<Resp>, Status>
+    where
+        F: FnOnce(Arc<Pipeline>, Req, Option<Instant>) -> Fut,
+        Fut: Future<Output = Result<Resp, PipelineError>>,
+    {
+        let started = Instant::now();
+        self.state.active.fetch_add(1, Ordering::SeqCst);
+        let _active = Active(&self.state.active);
+        let id = request
+            .metadata()
+            .get("x-request-id")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_owned)
+            .unwrap_or_else(|| self.next_id.fetch_add(1, Ordering::Relaxed).to_string());
+        let span = tracing::info_span!("request", method, request_id = %id);
+        let deadline = match request.metadata().get("grpc-timeout").map(|v| parse_grpc_timeout(v.as_bytes())) {
+            None => None,
+            Some(Some(d)) => Some(started + d.saturating_sub(DEADLINE_MARGIN)),
+            Some(None) => {
+                let s = Status::invalid_argument("grpc-timeout header: malformed");
+                telemetry::observe_request(method, s.code(), started.elapsed());
+                return Err(s);
+            }
+        };
+        let result = async {
+            let Some(pipeline) = self.state.pipeline.get().cloned() else {
+                return Err(Status::unavailable("models are still loading; retry shortly"));
+            };
+            let work = f(pipeline, request.into_inner(), deadline);
+            let outcome = match deadline {
+                Some(d) => {
+                    tokio::time::timeout_at(d.into(), work).await.unwrap_or(Err(PipelineError::DeadlineExceeded))
+                }
+                None => work.await,
+            };
+            outcome.map(Response::new).map_err(status)
+        }
+        .instrument(span.clone())
+        .await;
+        let code = result.as_ref().map_or_else(|s| s.code(), |_| Code::Ok);
+        let elapsed = started.elapsed();
+        telemetry::observe_request(method, code, elapsed);
+        span.in_scope(|| match &result {
+            Ok(_) => tracing::debug!(ms = elapsed.as_secs_f64() * 1e3, "ok"),
+            Err(s) if s.code() == Code::Internal => {
+                tracing::error!(code = telemetry::code_name(s.code()), message = s.message(), "failed")
+            }
+            Err(s) => tracing::info!(code = telemetry::code_name(s.code()), message = s.message(), "refused"),
+        });
+        result
+    }
+}
+
+fn status(e: PipelineError) -> Status {
+    let msg = e.to_string();
+    match e {
+        PipelineError::Invalid(_) | PipelineError::InvalidField { .. } => Status::invalid_argument(msg),
+        PipelineError::Overloaded(_) => Status::resource_exhausted(msg),
+        PipelineError::DeadlineExceeded => Status::deadline_exceeded(msg),
+        PipelineError::Internal(_) => Status::internal(msg),
+    }
+}
+
+/// The gRPC `grpc-timeout` header: up to 8 digits and a unit (H M S m u n).
+pub fn parse_grpc_timeout(v: &[u8]) -> Option<Duration> {
+    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 || !digits.iter().all(u8::is_ascii_digit) {
+        return None;
+    }
+    let n: u64 = std::str::from_utf8(digits).ok()?.parse().ok()?;
+    Some(match unit {
+        b"H" => Duration::from_secs(n * 3600),
+        b"M" => Duration::from_secs(n * 60),
+        b"S" => Duration::from_secs(n),
+        b"m" => Duration::from_millis(n),
+        b"u" => Duration::from_micros(n),
+        b"n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[tonic::async_trait]
+impl PredictionService for Service {
+    async fn predict_interaction(
+        &self,
+        request: Request<api::PredictInteractionRequest>,
+    ) -> Result<Response<api::PredictInteractionResponse>, Status> {
+        self.call("PredictInteraction", request, |p, r, d| async move { p.interaction(r, d).await }).await
+    }
+
+    async fn predict_motion(
+        &self,
+        request: Request<api::PredictMotionRequest>,
+    ) -> Result<Response<api::PredictMotionResponse>, Status> {
+        self.call("PredictMotion", request, |p, r, d| async move { p.motion(r, d).await }).await
+    }
+
+    async fn get_model_info(
+        &self,
+        request: Request<api::GetModelInfoRequest>,
+    ) -> Result<Response<api::GetModelInfoResponse>, Status> {
+        self.call("GetModelInfo", request, |p, _, _| async move { Ok(p.model_info()) }).await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeouts_parse_per_the_spec() {
+        assert_eq!(parse_grpc_timeout(b"250m"), Some(Duration::from_millis(250)));
+        assert_eq!(parse_grpc_timeout(b"2S"), Some(Duration::from_secs(2)));
+        assert_eq!(parse_grpc_timeout(b"1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_grpc_timeout(b"99999999n"), Some(Duration::from_nanos(99_999_999)));
+        for bad in [&b""[..], b"m", b"123456789m", b"12x", b"-1S", b"1.5S"] {
+            assert_eq!(parse_grpc_timeout(bad), None, "{:?}", std::str::from_utf8(bad));
+        }
+    }
+}

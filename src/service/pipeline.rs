@@ -1,0 +1,387 @@
+//! The core of the service: one request in, one response out, through the
+//! stages of DESIGN §8. Admission control first (a bounded queue in front of
+//! a bounded number of requests in the pipeline; beyond it
+//! RESOURCE_EXHAUSTED at once), then decoding, validation and
+//! rasterization on a bounded pool of blocking threads, then the models'
+//! batchers, then decoding to the API's messages.
+//!
+//! In re-rasterized mode a pair takes two trips through inference: AIR for
+//! both agents (their top-1 futures), then AIR² on the base images with the
+//! partner's future drawn on. In green mode one AIR² trip. An ensemble sends
+//! the same rows to every member and averages (`JointSpec::decode`).
+//! Dropping the request's future (client cancelled, deadline passed)
+//! withdraws its queued work.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::sync::Semaphore;
+
+use crate::anchors::K;
+use crate::contract::{ModelKind, ModelMetadata, RasterMode};
+use crate::inference::{AirSpec, InferenceError, JointPrediction, JointSpec, Marginal, Outputs, Rows};
+use crate::proto::air2::v1 as api;
+use crate::scene::{AgentType, Limits, Scene, SceneError};
+
+use super::batcher::{BatchError, Batcher};
+use super::telemetry;
+
+/// Largest `options.num_modes`.
+pub const MAX_JOINT_MODES: u32 = 64;
+/// Joint modes when the request says 0.
+pub const DEFAULT_JOINT_MODES: u32 = 6;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Invalid(#[from] SceneError),
+    #[error("{field}: {reason}")]
+    InvalidField { field: &'static str, reason: String },
+    #[error("overloaded: {0} requests queued; retry with backoff")]
+    Overloaded(usize),
+    #[error("deadline exceeded")]
+    DeadlineExceeded,
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl From<BatchError> for PipelineError {
+    fn from(e: BatchError) -> Self {
+        match e {
+            BatchError::DeadlineExceeded => PipelineError::DeadlineExceeded,
+            other => PipelineError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<InferenceError> for PipelineError {
+    fn from(e: InferenceError) -> Self {
+        match e {
+            // Resolved pairs are predictable; this guards a future caller.
+            InferenceError::NotPredicted(id) => {
+                PipelineError::InvalidField { field: "agent_ids", reason: format!("agent {id} cannot be predicted") }
+            }
+            other => PipelineError::Internal(other.to_string()),
+        }
+    }
+}
+
+/// Request limits of the pipeline (from `server.*` config).
+#[derive(Clone, Debug)]
+pub struct PipelineLimits {
+    pub scene: Limits,
+    pub max_concurrent: usize,
+    pub max_queued: usize,
+    pub raster_workers: usize,
+    /// Images per inference call a motion request is cut into.
+    pub motion_chunk: usize,
+    pub max_motion_agents: usize,
+}
+
+/// One loaded model with its batcher.
+pub struct Served<S> {
+    pub spec: Arc<S>,
+    pub batcher: Batcher,
+}
+
+pub struct Pipeline {
+    air: Served<AirSpec>,
+    /// One or more AIR² models (an ensemble), sharing raster and anchors.
+    joint: Vec<Served<JointSpec>>,
+    limits: PipelineLimits,
+    /// Admitted requests (running + queued).
+    admitted: Arc<Semaphore>,
+    /// Requests in the pipeline.
+    running: Arc<Semaphore>,
+    raster: Arc<Semaphore>,
+}
+
+/// Holds a request's place in the pipeline; released on drop.
+struct Slot {
+    _admitted: tokio::sync::OwnedSemaphorePermit,
+    _running: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        metrics::gauge!("air2_in_flight_requests").decrement(1.0);
+    }
+}
+
+struct Prepared {
+    scene: Arc<Scene>,
+    pair: [usize; 2],
+    rows: Rows,
+    bases: Vec<crate::raster::Raster>,
+}
+
+impl Pipeline {
+    pub fn new(air: Served<AirSpec>, joint: Vec<Served<JointSpec>>, limits: PipelineLimits) -> Self {
+        assert!(!joint.is_empty(), "the server loads at least one AIR² model");
+        Self {
+            admitted: Arc::new(Semaphore::new(limits.max_concurrent + limits.max_queued)),
+            running: Arc::new(Semaphore::new(limits.max_concurrent)),
+            raster: Arc::new(Semaphore::new(limits.raster_workers.max(1))),
+            air,
+            joint,
+            limits,
+        }
+    }
+
+    /// Every model's metadata: AIR first, then each AIR² member.
+    pub fn models(&self) -> Vec<&ModelMetadata> {
+        std::iter::once(&self.air.spec.metadata).chain(self.joint.iter().map(|j| &j.spec.metadata)).collect()
+    }
+
+    async fn admit(&self) -> Result<Slot, PipelineError> {
+        let admitted =
+            self.admitted.clone().try_acquire_owned().map_err(|_| PipelineError::Overloaded(self.limits.max_queued))?;
+        let started = Instant::now();
+        metrics::gauge!("air2_queued_requests").increment(1.0);
+        let running = self.running.clone().acquire_owned().await;
+        metrics::gauge!("air2_queued_requests").decrement(1.0);
+        let running = running.map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
+        telemetry::observe_stage("admission", started.elapsed());
+        metrics::gauge!("air2_in_flight_requests").increment(1.0);
+        Ok(Slot { _admitted: admitted, _running: running })
+    }
+
+    /// Runs `f` on the blocking pool, at most `raster_workers` at once.
+    async fn blocking<T: Send + 'static>(
+        &self,
+        stage: &'static str,
+        f: impl FnOnce() -> Result<T, PipelineError> + Send + 'static,
+    ) -> Result<T, PipelineError> {
+        let _permit = self.raster.acquire().await.map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
+        let joined = tokio::task::spawn_blocking(move || {
+            let t = Instant::now();
+            let r = f();
+            telemetry::observe_stage(stage, t.elapsed());
+            r
+        })
+        .await;
+        joined.unwrap_or_else(|e| {
+            tracing::error!(error = %e, "a pipeline task panicked");
+            Err(PipelineError::Internal(format!("{stage} failed unexpectedly")))
+        })
+    }
+
+    pub async fn interaction(
+        &self,
+        req: api::PredictInteractionRequest,
+        deadline: Option<Instant>,
+    ) -> Result<api::PredictInteractionResponse, PipelineError> {
+        let num_modes = match req.options.as_ref().map_or(0, |o| o.num_modes) {
+            0 => DEFAULT_JOINT_MODES,
+            n if n > MAX_JOINT_MODES => {
+                return Err(PipelineError::InvalidField {
+                    field: "options.num_modes",
+                    reason: format!("must be at most {MAX_JOINT_MODES}, got {n}"),
+                });
+            }
+            n => n,
+        } as usize;
+        let include_marginals = req.options.as_ref().is_some_and(|o| o.include_marginals);
+        let _slot = self.admit().await?;
+
+        let (scene_limits, air, joint) = (self.limits.scene.clone(), self.air.spec.clone(), self.joint[0].spec.clone());
+        let rerasterized = joint.raster_mode() == RasterMode::Rerasterized;
+        let prepared = self
+            .blocking("raster", move || {
+                let scene = Scene::from_input(req.scene.as_ref(), &scene_limits, "scene")?;
+                let pair = if req.agent_ids.is_empty() && !scene.objects_of_interest.is_empty() {
+                    scene.resolve_pair(&scene.objects_of_interest, "scene.womd_scenario.objects_of_interest")?
+                } else {
+                    scene.resolve_pair(&req.agent_ids, "agent_ids")?
+                };
+                let (rows, bases) =
+                    if rerasterized { air.rows(&scene, &pair)? } else { (joint.rows(&scene, pair, None)?, Vec::new()) };
+                Ok(Prepared { scene: Arc::new(scene), pair, rows, bases })
+            })
+            .await?;
+        let Prepared { scene, pair, rows, bases } = prepared;
+
+        let joint_rows = if rerasterized {
+            let out = self.air.batcher.submit(rows, deadline).await?;
+            let (air, joint, scene) = (self.air.spec.clone(), self.joint[0].spec.clone(), scene.clone());
+            self.blocking("raster", move || {
+                let m = air.decode(&scene, &pair, &out);
+                let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
+                Ok(joint.rows(&scene, pair, Some((&bases, futures)))?)
+            })
+            .await?
+        } else {
+            rows
+        };
+
+        // Every member gets the rows before any is awaited, so an ensemble's
+        // calls run in parallel.
+        let last = self.joint.len() - 1;
+        let mut pending = Vec::with_capacity(self.joint.len());
+        let mut joint_rows = Some(joint_rows);
+        for (i, member) in self.joint.iter().enumerate() {
+            let rows = if i == last { joint_rows.take().expect("rows") } else { joint_rows.clone().expect("rows") };
+            pending.push(member.batcher.submit(rows, deadline));
+        }
+        let mut outs: Vec<Outputs> = Vec::with_capacity(pending.len());
+        for p in pending {
+            outs.push(p.await?);
+        }
+
+        let t = Instant::now();
+        let prediction = self.joint[0].spec.decode(&scene, pair, &outs, num_modes);
+        let ids = pair.map(|a| scene.agents[a].id);
+        let response = interaction_response(&self.joint[0].spec.metadata, ids, &prediction, include_marginals);
+        telemetry::observe_stage("postprocess", t.elapsed());
+        Ok(response)
+    }
+
+    pub async fn motion(
+        &self,
+        req: api::PredictMotionRequest,
+        deadline: Option<Instant>,
+    ) -> Result<api::PredictMotionResponse, PipelineError> {
+        if req.max_modes as usize > K {
+            return Err(PipelineError::InvalidField {
+                field: "max_modes",
+                reason: format!("must be at most {K}, got {}", req.max_modes),
+            });
+        }
+        if req.agent_ids.len() > self.limits.max_motion_agents {
+            return Err(PipelineError::InvalidField {
+                field: "agent_ids",
+                reason: format!(
+                    "at most {} agents per request, got {}",
+                    self.limits.max_motion_agents,
+                    req.agent_ids.len()
+                ),
+            });
+        }
+        let _slot = self.admit().await?;
+        let (scene_limits, air, max_agents) =
+            (self.limits.scene.clone(), self.air.spec.clone(), self.limits.max_motion_agents);
+        let chunk = self.limits.motion_chunk.max(1);
+        let (scene, targets, chunks) = self
+            .blocking("raster", move || {
+                let scene = Scene::from_input(req.scene.as_ref(), &scene_limits, "scene")?;
+                let targets = if req.agent_ids.is_empty() && !scene.tracks_to_predict.is_empty() {
+                    scene.resolve_targets(&scene.tracks_to_predict, "scene.womd_scenario.tracks_to_predict")?
+                } else if req.agent_ids.is_empty() {
+                    return Err(PipelineError::InvalidField {
+                        field: "agent_ids",
+                        reason: "must name at least one agent (or send a WOMD scenario with tracks_to_predict)".into(),
+                    });
+                } else {
+                    scene.resolve_targets(&req.agent_ids, "agent_ids")?
+                };
+                if targets.len() > max_agents {
+                    return Err(PipelineError::InvalidField {
+                        field: "scene.womd_scenario.tracks_to_predict",
+                        reason: format!("at most {max_agents} agents per request, got {}", targets.len()),
+                    });
+                }
+                let mut chunks = Vec::new();
+                for c in targets.chunks(chunk) {
+                    chunks.push(air.rows(&scene, c)?.0);
+                }
+                Ok((Arc::new(scene), targets, chunks))
+            })
+            .await?;
+        let pending: Vec<_> = chunks.into_iter().map(|rows| self.air.batcher.submit(rows, deadline)).collect();
+        let t0 = Instant::now();
+        let mut marginals: Vec<Marginal> = Vec::with_capacity(targets.len());
+        let mut waited = std::time::Duration::ZERO;
+        for (p, agents) in pending.into_iter().zip(targets.chunks(chunk)) {
+            let w = Instant::now();
+            let out = p.await?;
+            waited += w.elapsed();
+            marginals.extend(self.air.spec.decode(&scene, agents, &out));
+        }
+        let max_modes = if req.max_modes == 0 { K } else { req.max_modes as usize };
+        let agents =
+            targets.iter().zip(&marginals).map(|(&a, m)| agent_prediction(scene.agents[a].id, m, max_modes)).collect();
+        telemetry::observe_stage("postprocess", t0.elapsed().saturating_sub(waited));
+        Ok(api::PredictMotionResponse { agents, model: Some(model_ref(&self.air.spec.metadata)) })
+    }
+
+    pub fn model_info(&self) -> api::GetModelInfoResponse {
+        api::GetModelInfoResponse { models: self.models().into_iter().map(model_info).collect() }
+    }
+}
+
+fn model_ref(m: &ModelMetadata) -> api::ModelRef {
+    api::ModelRef { name: m.name.clone(), version: m.version.clone() }
+}
+
+fn trajectory(points: &[[f64; 2]]) -> api::Trajectory {
+    api::Trajectory { points: points.iter().map(|&[x, y]| api::Point2 { x, y }).collect() }
+}
+
+fn agent_prediction(id: i64, m: &Marginal, max_modes: usize) -> api::AgentPrediction {
+    api::AgentPrediction {
+        agent_id: id,
+        modes: m
+            .probabilities
+            .iter()
+            .zip(&m.trajectories)
+            .take(max_modes)
+            .map(|(&p, t)| api::MarginalMode { confidence: p, trajectory: Some(trajectory(t)) })
+            .collect(),
+    }
+}
+
+fn interaction_response(
+    meta: &ModelMetadata,
+    ids: [i64; 2],
+    p: &JointPrediction,
+    include_marginals: bool,
+) -> api::PredictInteractionResponse {
+    api::PredictInteractionResponse {
+        agent_ids: ids.to_vec(),
+        modes: p
+            .modes
+            .iter()
+            .map(|m| api::JointMode {
+                confidence: m.confidence,
+                trajectories: m.trajectories.iter().map(|t| trajectory(t)).collect(),
+            })
+            .collect(),
+        marginals: if include_marginals {
+            ids.iter().zip(&p.marginals).map(|(&id, m)| agent_prediction(id, m, usize::MAX)).collect()
+        } else {
+            Vec::new()
+        },
+        model: Some(model_ref(meta)),
+    }
+}
+
+pub fn model_info(m: &ModelMetadata) -> api::ModelInfo {
+    let kind = match m.kind {
+        ModelKind::Air => api::ModelKind::Air,
+        ModelKind::Air2 => api::ModelKind::Air2,
+    };
+    let raster_mode = match m.raster_mode {
+        None => api::RasterMode::Unspecified,
+        Some(RasterMode::Green) => api::RasterMode::Green,
+        Some(RasterMode::Rerasterized) => api::RasterMode::Rerasterized,
+    };
+    let anchors = AgentType::PREDICTED
+        .iter()
+        .map(|&t| api::AnchorCount { agent_type: t.code(), count: m.anchors.get(t).map_or(0, |a| a.count()) as u32 })
+        .collect();
+    api::ModelInfo {
+        model: Some(model_ref(m)),
+        kind: kind as i32,
+        contract_version: m.contract_version,
+        raster_mode: raster_mode as i32,
+        raster: Some(api::RasterGeometry {
+            width: m.raster.width,
+            height: m.raster.height,
+            pixels_per_metre: m.raster.pixels_per_metre,
+            agent_column: m.raster.agent_column,
+            agent_row: m.raster.agent_row,
+        }),
+        anchors,
+        metadata_json: m.to_json(),
+    }
+}

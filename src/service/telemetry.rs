@@ -1,0 +1,129 @@
+//! Observability: the Prometheus metrics the service exports and the
+//! tracing subscriber (human or JSON logs).
+//!
+//! Metrics go through the `metrics` facade into one process-wide Prometheus
+//! recorder; `serve_metrics` answers `GET /metrics` on its own port. Names:
+//! - `air2_requests_total{method, code}`: answered requests by gRPC code;
+//! - `air2_request_duration_seconds{method}`: end to end, in the handler;
+//! - `air2_stage_duration_seconds{stage}`: `admission` (waiting for a
+//!   pipeline slot), `raster` (decode, validate, rasterize), `batch_wait`
+//!   (waiting to be batched), `inference` (one ONNX Runtime call),
+//!   `postprocess` (decoding to the response);
+//! - `air2_batch_size{model}`: images per ONNX Runtime call;
+//! - `air2_in_flight_requests`, `air2_queued_requests`: gauges;
+//! - `air2_model_info{role, name, version, kind, raster_mode}`: 1 per model.
+
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+
+use super::config::{LogFormat, LoggingConfig};
+
+static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+
+const LATENCY_BUCKETS: &[f64] =
+    &[0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0];
+
+/// The process-wide recorder (installed on first use; later calls, e.g. a
+/// second server in one test process, share it).
+pub fn handle() -> &'static PrometheusHandle {
+    HANDLE.get_or_init(|| {
+        let recorder = PrometheusBuilder::new()
+            .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
+            .and_then(|b| b.set_buckets_for_metric(Matcher::Full("air2_batch_size".into()), BATCH_BUCKETS))
+            .expect("bucket lists are non-empty")
+            .build_recorder();
+        let handle = recorder.handle();
+        // Fails only if another recorder was installed first (an embedding
+        // application's); ours then still renders, just empty.
+        let _ = metrics::set_global_recorder(recorder);
+        describe();
+        handle
+    })
+}
+
+fn describe() {
+    metrics::describe_counter!("air2_requests_total", "Answered requests by method and gRPC status code");
+    metrics::describe_histogram!(
+        "air2_request_duration_seconds",
+        metrics::Unit::Seconds,
+        "End-to-end request latency in the server"
+    );
+    metrics::describe_histogram!(
+        "air2_stage_duration_seconds",
+        metrics::Unit::Seconds,
+        "Time per pipeline stage: admission, raster, batch_wait, inference, postprocess"
+    );
+    metrics::describe_histogram!("air2_batch_size", "Images per ONNX Runtime call");
+    metrics::describe_gauge!("air2_in_flight_requests", "Requests in the pipeline");
+    metrics::describe_gauge!("air2_queued_requests", "Requests admitted and waiting for a pipeline slot");
+    metrics::describe_gauge!("air2_model_info", "Loaded models (value 1)");
+}
+
+pub fn observe_stage(stage: &'static str, d: Duration) {
+    metrics::histogram!("air2_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
+}
+
+pub fn observe_batch(model: &'static str, n: usize) {
+    metrics::histogram!("air2_batch_size", "model" => model).record(n as f64);
+}
+
+pub fn observe_request(method: &'static str, code: tonic::Code, d: Duration) {
+    metrics::counter!("air2_requests_total", "method" => method, "code" => code_name(code)).increment(1);
+    metrics::histogram!("air2_request_duration_seconds", "method" => method).record(d.as_secs_f64());
+}
+
+/// gRPC's canonical upper-case code names (what grpcurl prints).
+pub fn code_name(code: tonic::Code) -> &'static str {
+    use tonic::Code::*;
+    match code {
+        Ok => "OK",
+        Cancelled => "CANCELLED",
+        Unknown => "UNKNOWN",
+        InvalidArgument => "INVALID_ARGUMENT",
+        DeadlineExceeded => "DEADLINE_EXCEEDED",
+        NotFound => "NOT_FOUND",
+        AlreadyExists => "ALREADY_EXISTS",
+        PermissionDenied => "PERMISSION_DENIED",
+        ResourceExhausted => "RESOURCE_EXHAUSTED",
+        FailedPrecondition => "FAILED_PRECONDITION",
+        Aborted => "ABORTED",
+        OutOfRange => "OUT_OF_RANGE",
+        Unimplemented => "UNIMPLEMENTED",
+        Internal => "INTERNAL",
+        Unavailable => "UNAVAILABLE",
+        DataLoss => "DATA_LOSS",
+        Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+/// Serves `GET /metrics` on `addr` until `shutdown` resolves.
+pub async fn serve_metrics(
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let handle = handle();
+    let app = axum::Router::new()
+        .route("/metrics", axum::routing::get(move || async move { handle.render() }))
+        .route("/", axum::routing::get(|| async { "air2: metrics at /metrics\n" }));
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}
+
+/// Binds the metrics port (separately, so a bind failure is a start-up error).
+pub async fn bind_metrics(addr: SocketAddr) -> std::io::Result<tokio::net::TcpListener> {
+    tokio::net::TcpListener::bind(addr).await
+}
+
+/// Installs the tracing subscriber for the binary (once per process).
+pub fn init_logging(cfg: &LoggingConfig) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cfg.filter));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match cfg.format {
+        LogFormat::Human => builder.try_init(),
+        LogFormat::Json => builder.json().with_current_span(true).try_init(),
+    };
+}
