@@ -182,3 +182,112 @@ fn concat(jobs: &[Job]) -> Rows {
     }
     rows
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::anchors::K;
+    use crate::features::FEATURE_LEN;
+    use crate::inference::InferenceError;
+    use std::sync::{Arc, Mutex};
+
+    /// Echoes each row's first feature into its first logit; records batch
+    /// sizes; fails on a row marked -1 and panics on one marked -2.
+    struct Fake {
+        calls: Arc<Mutex<Vec<usize>>>,
+        delay: Duration,
+    }
+
+    impl Backend for Fake {
+        fn run(&mut self, rows: &Rows) -> Result<Outputs, InferenceError> {
+            self.calls.lock().unwrap().push(rows.n);
+            std::thread::sleep(self.delay);
+            let marks: Vec<f32> = (0..rows.n).map(|r| rows.features[r * FEATURE_LEN]).collect();
+            if marks.contains(&-2.0) {
+                panic!("fake backend panics");
+            }
+            if marks.contains(&-1.0) {
+                return Err(InferenceError::Run("fake failure".into()));
+            }
+            let mut logits = vec![0.0; rows.n * K];
+            for (r, m) in marks.iter().enumerate() {
+                logits[r * K] = *m;
+            }
+            Ok(Outputs { n: rows.n, logits, trajectories: vec![0.0; rows.n * K * 160], joint_logits: vec![] })
+        }
+    }
+
+    fn rows(marks: &[f32]) -> Rows {
+        let mut r = Rows::new(1, 1);
+        r.n = marks.len();
+        r.image = vec![0.0; 3 * r.n];
+        r.features = marks.iter().flat_map(|&m| std::iter::once(m).chain([0.0; FEATURE_LEN - 1])).collect();
+        r.agent_type = vec![0.0; 3 * r.n];
+        r
+    }
+
+    fn batcher(max: usize, delay: Duration) -> (Batcher, Arc<Mutex<Vec<usize>>>) {
+        let calls = Arc::new(Mutex::new(Vec::new()));
+        let fake = Fake { calls: calls.clone(), delay: Duration::from_millis(20) };
+        let b = Batcher::spawn("test", vec![Box::new(fake)], BatchPolicy { max_batch_size: max, max_batch_delay: delay });
+        (b, calls)
+    }
+
+    fn firsts(o: &Outputs) -> Vec<f32> {
+        (0..o.n).map(|r| o.row_logits(r)[0]).collect()
+    }
+
+    #[tokio::test]
+    async fn concurrent_jobs_share_a_call_and_get_their_own_rows_back() {
+        let (b, calls) = batcher(8, Duration::from_millis(1));
+        // The first job runs alone (nobody joined within 1 ms); the three
+        // queued while it runs form the next batch.
+        let first = b.submit(rows(&[1.0, 2.0]), None);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        let pending: Vec<_> = (0..3).map(|i| b.submit(rows(&[10.0 + i as f32, 20.0 + i as f32]), None)).collect();
+        assert_eq!(firsts(&first.await.unwrap()), [1.0, 2.0]);
+        for (i, p) in pending.into_iter().enumerate() {
+            assert_eq!(firsts(&p.await.unwrap()), [10.0 + i as f32, 20.0 + i as f32]);
+        }
+        assert_eq!(*calls.lock().unwrap(), [2, 6]);
+    }
+
+    #[tokio::test]
+    async fn batches_stop_at_max_batch_size_and_off_means_one_job_per_call() {
+        let (b, calls) = batcher(4, Duration::from_millis(50));
+        let p: Vec<_> = (0..3).map(|i| b.submit(rows(&[i as f32, 0.5]), None)).collect();
+        for (i, f) in p.into_iter().enumerate() {
+            assert_eq!(firsts(&f.await.unwrap())[0], i as f32);
+        }
+        assert!(calls.lock().unwrap().iter().all(|&n| n <= 4), "{:?}", calls.lock().unwrap());
+        let (off, calls) = batcher(0, Duration::ZERO);
+        let p: Vec<_> = (0..3).map(|i| off.submit(rows(&[i as f32, 0.5]), None)).collect();
+        for f in p {
+            f.await.unwrap();
+        }
+        assert_eq!(*calls.lock().unwrap(), [2, 2, 2]);
+    }
+
+    #[tokio::test]
+    async fn expired_and_abandoned_work_never_reaches_the_backend() {
+        let (b, calls) = batcher(8, Duration::from_millis(1));
+        let busy = b.submit(rows(&[1.0, 1.0]), None);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        let expired = b.submit(rows(&[7.0, 7.0]), Some(Instant::now() + Duration::from_millis(5)));
+        drop(b.submit(rows(&[8.0, 8.0]), None)); // the client went away
+        busy.await.unwrap();
+        assert!(matches!(expired.await, Err(BatchError::DeadlineExceeded)));
+        b.submit(rows(&[3.0, 3.0]), None).await.unwrap();
+        assert_eq!(*calls.lock().unwrap(), [2, 2], "only the live jobs ran");
+    }
+
+    #[tokio::test]
+    async fn a_failing_or_panicking_call_fails_only_its_batch() {
+        let (b, _) = batcher(0, Duration::ZERO);
+        for mark in [-1.0, -2.0] {
+            let e = b.submit(rows(&[mark, 0.0]), None).await.unwrap_err();
+            assert!(matches!(e, BatchError::Inference(_)), "{e:?}");
+            assert_eq!(firsts(&b.submit(rows(&[5.0, 6.0]), None).await.unwrap()), [5.0, 6.0]);
+        }
+    }
+}
