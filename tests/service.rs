@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use air2::proto::air2::v1 as api;
 use air2::scene::{Limits, Scene};
-use air2::service::server::{DEFAULT_AIR, ModelSource};
 use air2::service::ModelSources;
+use air2::service::server::{DEFAULT_AIR, ModelSource};
 use support::*;
 use tonic::Code;
 use tonic_health::ServingStatus;
