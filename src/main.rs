@@ -18,8 +18,9 @@ use air2::tfrecord::RecordReader;
 #[derive(Parser)]
 #[command(name = "air2", version, about = "AIR² joint motion prediction")]
 struct Cli {
+    /// Default: `serve` with the configuration's defaults.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand)]
@@ -106,7 +107,8 @@ struct RenderArgs {
 }
 
 fn main() -> anyhow::Result<()> {
-    match Cli::parse().command {
+    let command = Cli::parse().command.unwrap_or(Command::Serve(ServeArgs { config: None, addr: None, metrics_addr: None }));
+    match command {
         Command::Serve(args) => serve(args),
         Command::Health(args) => health(args),
         Command::Render(args) => {

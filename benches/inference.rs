@@ -1,0 +1,59 @@
+//! The bare ONNX Runtime cost of one PredictInteraction with the built-in
+//! default models, on the fixture's first pair, with the session options the
+//! server uses by default (intra-op threads = cores, no spinning): the
+//! baseline the service's end-to-end latency is compared with (README,
+//! "Service benchmarks").
+//! - `ort/air_2_images`, `ort/air2_2_images`: one `Backend::run` of each
+//!   model on the request's two rows (re-rasterized mode makes both calls);
+//! - `ort/air2_batch_{4,8,16}`: the AIR² call on 2, 4, 8 pairs at once, for
+//!   the per-image cost of batching;
+//! - `library/joint_predict`: `JointModel::predict` (rasters, both calls,
+//!   decoding) without gRPC.
+//!
+//! cargo bench --bench inference
+
+use air2::inference::{AirModel, AirSpec, Backend, JointModel, JointSpec, Rows, load_backend};
+use air2::runtime::SessionOptions;
+use air2::scene::{Limits, Scene};
+use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+use criterion::{Criterion, criterion_group, criterion_main};
+
+fn bench(c: &mut Criterion) {
+    let opts = SessionOptions { intra_threads: air2::service::Config::cores(), spinning: false };
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/intersections.tfrecord");
+    let record = air2::tfrecord::RecordReader::open(fixture).unwrap().next().unwrap().unwrap();
+    let scene = Scene::from_womd_bytes(&record, &Limits::default(), "s").unwrap();
+    let pair = scene.resolve_pair(&scene.objects_of_interest, "pair").unwrap();
+
+    let (air_meta, mut air) = load_backend(DEFAULT_AIR, air2::contract::ModelKind::Air, &opts).unwrap();
+    let (joint_meta, mut joint) = load_backend(DEFAULT_AIR2, air2::contract::ModelKind::Air2, &opts).unwrap();
+    let air_spec = AirSpec::new(air_meta).unwrap();
+    let joint_spec = JointSpec::new(joint_meta).unwrap();
+    let (air_rows, bases) = air_spec.rows(&scene, &pair).unwrap();
+    let m = air_spec.decode(&scene, &pair, &air.run(&air_rows).unwrap());
+    let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
+    let joint_rows = joint_spec.rows(&scene, pair, Some((&bases, futures))).unwrap();
+
+    let mut g = c.benchmark_group("ort");
+    g.bench_function("air_2_images", |b| b.iter(|| air.run(&air_rows).unwrap()));
+    g.bench_function("air2_2_images", |b| b.iter(|| joint.run(&joint_rows).unwrap()));
+    for pairs in [2usize, 4, 8] {
+        let mut rows = Rows::new(joint_rows.height, joint_rows.width);
+        for _ in 0..pairs {
+            rows.extend(&joint_rows);
+        }
+        g.bench_function(format!("air2_batch_{}", 2 * pairs), |b| b.iter(|| joint.run(&rows).unwrap()));
+    }
+    g.finish();
+
+    let air_model = AirModel::load(DEFAULT_AIR, &opts).unwrap();
+    let mut model = JointModel::load(DEFAULT_AIR2, Some(air_model), &opts).unwrap();
+    c.bench_function("library/joint_predict", |b| b.iter(|| model.predict(&scene, pair, 6).unwrap()));
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(4));
+    targets = bench
+}
+criterion_main!(benches);
