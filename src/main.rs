@@ -107,7 +107,8 @@ struct RenderArgs {
 }
 
 fn main() -> anyhow::Result<()> {
-    let command = Cli::parse().command.unwrap_or(Command::Serve(ServeArgs { config: None, addr: None, metrics_addr: None }));
+    let command =
+        Cli::parse().command.unwrap_or(Command::Serve(ServeArgs { config: None, addr: None, metrics_addr: None }));
     match command {
         Command::Serve(args) => serve(args),
         Command::Health(args) => health(args),

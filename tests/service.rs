@@ -323,3 +323,37 @@ async fn metrics_report_requests_stages_and_batches() {
     }
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_ensemble_of_one_model_twice_answers_like_the_model() {
+    let single = start(config()).await;
+    let cfg = config();
+    let mut sources = ModelSources::from_config(&cfg).unwrap();
+    sources.air2.push(sources.air2[0].clone());
+    let ensemble = spawn(cfg, sources).await;
+    ensemble.wait_for(ServingStatus::Serving, Duration::from_secs(120)).await;
+    let record = womd_records().remove(0);
+    let a = single.client().await.predict_interaction(womd_request(&record)).await.unwrap().into_inner();
+    let b = ensemble.client().await.predict_interaction(womd_request(&record)).await.unwrap().into_inner();
+    assert_eq!(a.modes.len(), b.modes.len());
+    for (x, y) in a.modes.iter().zip(&b.modes) {
+        assert!((x.confidence - y.confidence).abs() < 1e-6);
+        for (tx, ty) in x.trajectories.iter().zip(&y.trajectories) {
+            for (p, q) in tx.points.iter().zip(&ty.points) {
+                assert!((p.x - q.x).abs() < 1e-4 && (p.y - q.y).abs() < 1e-4);
+            }
+        }
+    }
+    let info = ensemble.client().await.get_model_info(api::GetModelInfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.models.len(), 3, "AIR and both members");
+
+    // Members must agree on what anchor i means.
+    let meta = air2::contract::ModelMetadata::from_json(Some(&info.models[1].metadata_json)).unwrap();
+    let spec = air2::inference::JointSpec::new(meta.clone()).unwrap();
+    let mut other = meta.clone();
+    other.anchors.pedestrian = other.anchors.vehicle.clone();
+    assert!(spec.check_ensemble(&other).unwrap_err().to_string().contains("anchors"));
+    assert!(spec.check_ensemble(&meta).is_ok());
+    single.stop().await.unwrap();
+    ensemble.stop().await.unwrap();
+}

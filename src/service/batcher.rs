@@ -229,7 +229,8 @@ mod tests {
     fn batcher(max: usize, delay: Duration) -> (Batcher, Arc<Mutex<Vec<usize>>>) {
         let calls = Arc::new(Mutex::new(Vec::new()));
         let fake = Fake { calls: calls.clone(), delay: Duration::from_millis(20) };
-        let b = Batcher::spawn("test", vec![Box::new(fake)], BatchPolicy { max_batch_size: max, max_batch_delay: delay });
+        let b =
+            Batcher::spawn("test", vec![Box::new(fake)], BatchPolicy { max_batch_size: max, max_batch_delay: delay });
         (b, calls)
     }
 
