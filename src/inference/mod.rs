@@ -192,6 +192,10 @@ impl AirSpec {
     }
 }
 
+/// The re-rasterized input of a pair: each agent's base image and each
+/// agent's predicted future (80 world points), drawn on the other's image.
+pub type Rerasterized<'a> = (&'a [Raster], [&'a [[f64; 2]]; 2]);
+
 /// Pre- and post-processing of an AIR² (joint) model, from its contract.
 pub struct JointSpec {
     pub metadata: ModelMetadata,
@@ -246,7 +250,7 @@ impl JointSpec {
         &self,
         scene: &Scene,
         pair: [usize; 2],
-        rerasterized: Option<(&[Raster], [&[[f64; 2]]; 2])>,
+        rerasterized: Option<Rerasterized<'_>>,
     ) -> Result<Rows, InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
