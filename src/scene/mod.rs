@@ -8,9 +8,11 @@
 //! finite numbers, sane sizes, unique ids, counts within limits.
 
 pub mod snapshot;
+pub mod to_snapshot;
 pub mod validate;
 pub mod womd;
 
+pub use to_snapshot::womd_to_snapshot;
 pub use validate::{Limits, SceneError};
 
 /// States in a history: 10 past steps plus the current one, at 10 Hz.
