@@ -16,6 +16,7 @@ pub mod features;
 pub mod fixture;
 pub mod frame;
 pub mod inference;
+pub mod loadtest;
 pub mod onnx;
 pub mod proto;
 pub mod raster;
