@@ -1,6 +1,7 @@
-//! The `air2` binary. Until the gRPC service lands, its one job is `render`:
+//! The `air2` binary. Until the gRPC service lands, its jobs are `render`:
 //! drawing the network's input images of a recorded scenario, for people to
-//! check the rasterizer's conventions.
+//! check the rasterizer's conventions, and `loadtest`: replaying recorded
+//! scenarios against a running server (see `air2::loadtest`).
 
 use std::path::PathBuf;
 
@@ -22,6 +23,9 @@ struct Cli {
 enum Command {
     /// Write the network input images of agents of a WOMD scenario as PNG.
     Render(RenderArgs),
+    /// Replay the objects_of_interest pairs of WOMD scenarios against a
+    /// running server; report throughput, latency percentiles and errors.
+    Loadtest(LoadtestArgs),
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -69,6 +73,55 @@ struct RenderArgs {
     out: PathBuf,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum LoadMethod {
+    /// PredictInteraction for the pair.
+    Interaction,
+    /// PredictMotion for the same two agents.
+    Motion,
+}
+
+#[derive(clap::Args)]
+struct LoadtestArgs {
+    /// The server, HOST:PORT.
+    #[arg(long)]
+    addr: String,
+    /// TFRecord file of WOMD `Scenario`s (plain or GZIP), replayed round-robin.
+    #[arg(long)]
+    scenarios: PathBuf,
+    /// Closed loop: this many workers, each with one request in flight
+    /// [default: 1].
+    #[arg(long, conflicts_with = "rate")]
+    concurrency: Option<usize>,
+    /// Open loop: start this many requests per second, answered or not;
+    /// latency counts from each request's scheduled start.
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Seconds to keep starting requests [default: 10].
+    #[arg(long, conflicts_with = "requests")]
+    duration: Option<f64>,
+    /// Send exactly this many requests instead of running for a duration.
+    #[arg(long)]
+    requests: Option<u64>,
+    /// Send each scene as its serialized WOMD Scenario instead of the native
+    /// snapshot.
+    #[arg(long)]
+    womd: bool,
+    /// Print one JSON object (fields: see `air2::loadtest::Report`).
+    #[arg(long)]
+    json: bool,
+    /// Modes asked for (num_modes / max_modes); 0 = the server's default.
+    #[arg(long, default_value_t = 0)]
+    num_modes: u32,
+    /// Per-request deadline in milliseconds; late requests are cancelled and
+    /// counted as DEADLINE_EXCEEDED.
+    #[arg(long)]
+    timeout_ms: Option<u64>,
+    /// Which RPC to load.
+    #[arg(long, value_enum, default_value = "interaction")]
+    method: LoadMethod,
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -77,7 +130,54 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Render(args) => render(args),
+        Command::Loadtest(args) => loadtest(args),
     }
+}
+
+fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
+    use air2::loadtest::{Load, Method, RequestOptions, RunConfig, SceneForm, Stop, Workload};
+    let load = match (args.concurrency, args.rate) {
+        (_, Some(r)) => Load::Rate(r),
+        (c, None) => Load::Concurrency(c.unwrap_or(1)),
+    };
+    let stop = match (args.duration, args.requests) {
+        (_, Some(n)) => Stop::Requests(n),
+        (d, None) => Stop::Duration(
+            std::time::Duration::try_from_secs_f64(d.unwrap_or(10.0))
+                .with_context(|| format!("--duration {}: not a number of seconds", d.unwrap_or(10.0)))?,
+        ),
+    };
+    let mut config = RunConfig::new(load, stop);
+    config.timeout = args.timeout_ms.map(std::time::Duration::from_millis);
+    let options = RequestOptions {
+        method: match args.method {
+            LoadMethod::Interaction => Method::Interaction,
+            LoadMethod::Motion => Method::Motion,
+        },
+        form: if args.womd { SceneForm::Womd } else { SceneForm::Snapshot },
+        num_modes: args.num_modes,
+    };
+    let workload = Workload::from_tfrecord(&args.scenarios, options)?;
+    for s in &workload.skipped {
+        eprintln!("skipped record {} ({}): {}", s.index, s.scenario_id, s.reason);
+    }
+    if !workload.skipped.is_empty() {
+        eprintln!(
+            "skipped {} of {} scenarios without a predictable objects_of_interest pair",
+            workload.skipped.len(),
+            workload.skipped.len() + workload.len()
+        );
+    }
+    let report = tokio::runtime::Runtime::new().context("starting the Tokio runtime")?.block_on(async {
+        let channel = air2::loadtest::connect(&args.addr).await?;
+        air2::loadtest::run(channel, &workload, &config).await
+    })?;
+    if args.json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{report}");
+    }
+    Ok(())
 }
 
 fn render(args: RenderArgs) -> anyhow::Result<()> {
