@@ -55,6 +55,18 @@ async fn womd_and_snapshot_round_trips() {
             [s.x, s.y]
         });
         check_interaction(&r, 6, now);
+        // The same scene as the planner's snapshot gets the same answer.
+        let scenario = <air2::proto::waymo::Scenario as prost::Message>::decode(&record[..]).unwrap();
+        let snap = air2::scene::womd_to_snapshot(&scenario, "s").unwrap();
+        let mut req = snapshot_request(snap, r.agent_ids.clone());
+        req.options = Some(api::InteractionOptions { num_modes: 0, include_marginals: true });
+        let s = client.predict_interaction(req).await.unwrap().into_inner();
+        assert_eq!(s.modes.len(), r.modes.len());
+        for (a, b) in s.modes.iter().zip(&r.modes) {
+            assert!((a.confidence - b.confidence).abs() < 1e-5, "{} vs {}", a.confidence, b.confidence);
+            let (p, q) = (&a.trajectories[1].points[79], &b.trajectories[1].points[79]);
+            assert!((p.x - q.x).abs() < 1e-3 && (p.y - q.y).abs() < 1e-3);
+        }
         assert_eq!(r.marginals.len(), 2);
         for (m, id) in r.marginals.iter().zip(&r.agent_ids) {
             assert_eq!(m.agent_id, *id);
@@ -356,4 +368,19 @@ async fn an_ensemble_of_one_model_twice_answers_like_the_model() {
     assert!(spec.check_ensemble(&meta).is_ok());
     single.stop().await.unwrap();
     ensemble.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_message_over_the_size_limit_is_refused_and_the_server_serves_on() {
+    let mut cfg = config();
+    cfg.server.max_message_bytes = 64 << 10;
+    let server = start(cfg).await;
+    let mut client = server.client().await;
+    let record = womd_records().remove(0);
+    assert!(record.len() > 64 << 10, "the fixture scenario is larger than the limit");
+    let s = client.predict_interaction(womd_request(&record)).await.unwrap_err();
+    assert!(matches!(s.code(), Code::OutOfRange | Code::ResourceExhausted), "{s:?}");
+    assert!(s.message().contains("message length too large") || s.message().contains("too large"), "{}", s.message());
+    client.predict_interaction(snapshot_request(snapshot(), vec![1, 2])).await.expect("small requests still served");
+    server.stop().await.unwrap();
 }
