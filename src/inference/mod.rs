@@ -132,6 +132,14 @@ fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
     type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
 }
 
+/// The rasterizer of a model's contract, once its kind is the expected one.
+fn rasterizer_for(metadata: &ModelMetadata, expected: ModelKind) -> Result<Rasterizer, InferenceError> {
+    if metadata.kind != expected {
+        return Err(InferenceError::Kind { expected, got: metadata.kind });
+    }
+    Ok(Rasterizer::new(metadata.raster.clone())?)
+}
+
 /// Pre- and post-processing of an AIR (marginal) model, from its contract.
 pub struct AirSpec {
     pub metadata: ModelMetadata,
@@ -140,10 +148,7 @@ pub struct AirSpec {
 
 impl AirSpec {
     pub fn new(metadata: ModelMetadata) -> Result<Self, InferenceError> {
-        if metadata.kind != ModelKind::Air {
-            return Err(InferenceError::Kind { expected: ModelKind::Air, got: metadata.kind });
-        }
-        let rasterizer = Rasterizer::new(metadata.raster.clone())?;
+        let rasterizer = rasterizer_for(&metadata, ModelKind::Air)?;
         Ok(Self { metadata, rasterizer })
     }
 
@@ -204,10 +209,7 @@ pub struct JointSpec {
 
 impl JointSpec {
     pub fn new(metadata: ModelMetadata) -> Result<Self, InferenceError> {
-        if metadata.kind != ModelKind::Air2 {
-            return Err(InferenceError::Kind { expected: ModelKind::Air2, got: metadata.kind });
-        }
-        let rasterizer = Rasterizer::new(metadata.raster.clone())?;
+        let rasterizer = rasterizer_for(&metadata, ModelKind::Air2)?;
         Ok(Self { metadata, rasterizer })
     }
 

@@ -29,24 +29,8 @@ use crate::proto::waymo::{self, map_feature::FeatureData};
 /// least one point). Type codes outside the WOMD enums are sent as 0, which
 /// is what `from_womd` makes of them.
 pub fn womd_to_snapshot(s: &waymo::Scenario, field: &str) -> Result<api::Scene, SceneError> {
-    let steps = s.tracks.iter().map(|t| t.states.len()).max().unwrap_or(0);
-    let current = s.current_time_index.unwrap_or(0);
-    // Same rule as `from_womd`, so both paths accept the same scenarios.
-    let current_index = usize::try_from(current).ok().filter(|&c| c < steps.max(1)).ok_or_else(|| {
-        SceneError::invalid(
-            format!("{field}.current_time_index"),
-            format!("{current} is not an index of the tracks' states (0..{steps})"),
-        )
-    })?;
-    let sdc = match s.sdc_track_index {
-        Some(i) => Some(usize::try_from(i).ok().filter(|&i| i < s.tracks.len()).ok_or_else(|| {
-            SceneError::invalid(
-                format!("{field}.sdc_track_index"),
-                format!("{i} is not an index of tracks (0..{})", s.tracks.len()),
-            )
-        })?),
-        None => None,
-    };
+    // Same checks as `from_womd`, so both paths accept the same scenarios.
+    let (current_index, sdc) = super::womd::womd_indices(s, field)?;
 
     let agents = s
         .tracks

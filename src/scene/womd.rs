@@ -37,24 +37,7 @@ impl Scene {
     pub fn from_womd(s: &waymo::Scenario, limits: &Limits, field: &str) -> Result<Scene, SceneError> {
         check_count(|| format!("{field}.tracks"), s.tracks.len(), limits.max_agents)?;
         check_count(|| format!("{field}.map_features"), s.map_features.len(), limits.max_map_features)?;
-        let steps = s.tracks.iter().map(|t| t.states.len()).max().unwrap_or(0);
-        let current = s.current_time_index.unwrap_or(0);
-        let current_index = usize::try_from(current).ok().filter(|&c| c < steps.max(1)).ok_or_else(|| {
-            SceneError::invalid(
-                format!("{field}.current_time_index"),
-                format!("{current} is not an index of the tracks' states (0..{steps})"),
-            )
-        })?;
-
-        let sdc = match s.sdc_track_index {
-            Some(i) if usize::try_from(i).ok().is_none_or(|i| i >= s.tracks.len()) => {
-                return Err(SceneError::invalid(
-                    format!("{field}.sdc_track_index"),
-                    format!("{i} is not an index of tracks (0..{})", s.tracks.len()),
-                ));
-            }
-            i => i.map(|i| i as usize),
-        };
+        let (current_index, sdc) = womd_indices(s, field)?;
 
         let mut agents = Vec::with_capacity(s.tracks.len());
         for (ti, t) in s.tracks.iter().enumerate() {
@@ -169,4 +152,27 @@ impl Scene {
             tracks_to_predict,
         })
     }
+}
+
+/// The scenario's current time step and SDC track, checked: the indices
+/// every reader of a WOMD `Scenario` (`from_womd`, `womd_to_snapshot`) needs.
+pub(crate) fn womd_indices(s: &waymo::Scenario, field: &str) -> Result<(usize, Option<usize>), SceneError> {
+    let steps = s.tracks.iter().map(|t| t.states.len()).max().unwrap_or(0);
+    let current = s.current_time_index.unwrap_or(0);
+    let current_index = usize::try_from(current).ok().filter(|&c| c < steps.max(1)).ok_or_else(|| {
+        SceneError::invalid(
+            format!("{field}.current_time_index"),
+            format!("{current} is not an index of the tracks' states (0..{steps})"),
+        )
+    })?;
+    let sdc = match s.sdc_track_index {
+        Some(i) if usize::try_from(i).ok().is_none_or(|i| i >= s.tracks.len()) => {
+            return Err(SceneError::invalid(
+                format!("{field}.sdc_track_index"),
+                format!("{i} is not an index of tracks (0..{})", s.tracks.len()),
+            ));
+        }
+        i => i.map(|i| i as usize),
+    };
+    Ok((current_index, sdc))
 }
