@@ -27,14 +27,18 @@ stage_means() { # mean seconds per stage from the Prometheus histograms
       /^air2_stage_duration_seconds_count/ { match($0, /stage="[a-z_]+"/); s=substr($0, RSTART+7, RLENGTH-8); cnt[s]=$2 }
       END { printf "{"; sep=""; for (s in sum) { printf "%s\"%s_ms\": %.3f", sep, s, 1000*sum[s]/cnt[s]; sep=", " } print "}" }'
 }
-for variant in "batching_on" "batching_off" "spinning_on"; do
+VARIANTS=${VARIANTS:-"default batching_off delay_500us spinning_on sessions_2"}
+for variant in $VARIANTS; do
     case $variant in
-        batching_on) envs=(AIR2__BATCHING__ENABLED=true) ;;
+        default) envs=(AIR2__BATCHING__ENABLED=true) ;;
         batching_off) envs=(AIR2__BATCHING__ENABLED=false) ;;
+        delay_500us) envs=(AIR2__BATCHING__MAX_BATCH_DELAY_US=500) ;;
+        delay_0) envs=(AIR2__BATCHING__MAX_BATCH_DELAY_US=0) ;;
         spinning_on) envs=(AIR2__MODELS__SPINNING=true) ;;
+        sessions_2) envs=(AIR2__MODELS__SESSIONS=2) ;;
+        *) echo "unknown variant $variant" >&2; exit 2 ;;
     esac
     for c in 1 4 16; do
-        [ "$variant" = spinning_on ] && [ "$c" = 16 ] && continue
         run_server "$variant" "${envs[@]}"
         $BIN loadtest --addr 127.0.0.1:$PORT --scenarios "$SCEN" --concurrency "$c" --duration 2 --json >/dev/null  # warm
         r=$($BIN loadtest --addr 127.0.0.1:$PORT --scenarios "$SCEN" --concurrency "$c" --duration "$SECS" --json)

@@ -103,7 +103,23 @@ async fn run(
         };
         let mut jobs = vec![first];
         let mut n = jobs[0].rows.n;
-        if policy.max_batch_size > 0 {
+        if policy.max_batch_size > 0 && policy.max_batch_delay.is_zero() {
+            // Greedy: take what is already queued, never wait (a zero tokio
+            // timeout would still wait for the timer's next 1 ms tick).
+            while n < policy.max_batch_size {
+                match rx.try_recv() {
+                    Ok(j) if n + j.rows.n <= policy.max_batch_size => {
+                        n += j.rows.n;
+                        jobs.push(j);
+                    }
+                    Ok(j) => {
+                        carry = Some(j);
+                        break;
+                    }
+                    Err(_) => break,
+                }
+            }
+        } else if policy.max_batch_size > 0 {
             let until = tokio::time::Instant::now() + policy.max_batch_delay;
             while n < policy.max_batch_size {
                 match tokio::time::timeout_at(until, rx.recv()).await {
@@ -251,6 +267,19 @@ mod tests {
             assert_eq!(firsts(&p.await.unwrap()), [10.0 + i as f32, 20.0 + i as f32]);
         }
         assert_eq!(*calls.lock().unwrap(), [2, 6]);
+    }
+
+    #[tokio::test]
+    async fn greedy_batching_takes_what_queued_while_the_session_was_busy() {
+        let (b, calls) = batcher(8, Duration::ZERO);
+        let first = b.submit(rows(&[1.0, 2.0]), None);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        let pending: Vec<_> = (0..3).map(|i| b.submit(rows(&[10.0 + i as f32, 0.0]), None)).collect();
+        first.await.unwrap();
+        for (i, p) in pending.into_iter().enumerate() {
+            assert_eq!(firsts(&p.await.unwrap())[0], 10.0 + i as f32);
+        }
+        assert_eq!(*calls.lock().unwrap(), [2, 6], "no wait for the first, one batch for the queued");
     }
 
     #[tokio::test]

@@ -253,7 +253,9 @@ pub async fn serve(
         .add_service(reflection_v1alpha)
         .add_service(service);
     let local = grpc.local_addr().ok();
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(grpc);
+    // TCP_NODELAY: a response is several small HTTP/2 frames, and Nagle's
+    // algorithm against the client's delayed ACK added ~40 ms per call.
+    let incoming = tonic::transport::server::TcpIncoming::from(grpc).with_nodelay(Some(true));
     let mut server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async move {
         let _ = drain_grpc.wait_for(|d| *d).await;
     }));
