@@ -9,6 +9,8 @@
 //!
 //! Data flows one way: bytes ([`tfrecord`], [`proto`]) -> a validated
 //! [`scene::Scene`] -> images ([`raster`]) -> the network ([`runtime`]).
+//! Offline, [`motion_metrics`] scores joint predictions against recorded
+//! scenes with the official WOMD interaction metrics.
 
 pub mod anchors;
 pub mod contract;
@@ -16,6 +18,7 @@ pub mod features;
 pub mod fixture;
 pub mod frame;
 pub mod inference;
+pub mod motion_metrics;
 pub mod onnx;
 pub mod proto;
 pub mod raster;
