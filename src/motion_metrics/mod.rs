@@ -25,7 +25,9 @@
 //!   speed-scaled lateral / longitudinal thresholds (in the ground-truth
 //!   heading frame at the measurement step), and invalid ground-truth steps
 //!   make a mode unmeasurable rather than wrong;
-//! - the overlap rate looks at the most confident mode only;
+//! - the overlap rate looks at the most confident mode only; the SDC gets no
+//!   special treatment (it may be one of the pair, and is an obstacle like
+//!   any agent valid now);
 //! - mAP pools the modes of all scenes per trajectory-shape bucket, ranks
 //!   them by raw confidence and allows one true positive per scene.
 

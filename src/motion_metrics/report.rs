@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 /// The five official metrics of a breakdown or an average, and soft mAP.
 /// A breakdown that received no prediction has -1 everywhere, as the op
-/// reports it.
+/// reports it; so has an average over no present breakdown.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MetricValues {
     #[serde(rename = "minADE")]

@@ -8,6 +8,7 @@ mod examples;
 mod joint;
 mod model;
 mod plot;
+mod score;
 mod simulate;
 mod train;
 
@@ -93,6 +94,20 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Score joint predictions with the official WOMD interaction metrics
+    /// (minADE, minFDE, miss rate, overlap rate, mAP per type and horizon);
+    /// prints the metrics JSON.
+    Score {
+        /// TFRecord of the WOMD `Scenario`s that were predicted.
+        #[arg(long)]
+        scenarios: PathBuf,
+        /// Predictions JSON (one pair per scenario, joint modes, world frame).
+        #[arg(long)]
+        predictions: PathBuf,
+        /// Write the metrics JSON here instead of stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -153,6 +168,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Export { run, out } => train::export_run(&run, &out),
+        Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
         Command::Anchors { shards, out, png, seed } => {
             let (set, sizes) = anchors_cmd::fit(&shards, seed)?;
             std::fs::write(&out, serde_json::to_string(&set)?).with_context(|| format!("writing {}", out.display()))?;
