@@ -182,8 +182,8 @@ pub fn score(
         max_tracks = max_tracks.max(scene.agents.len());
         let agents = resolve_agents(scene, entry, index, config)?;
         let mut modes = entry.modes(index, config)?;
-        let last = modes.last().expect("modes() refuses an empty list").clone();
-        modes.resize_with(num_modes, || predictions::Mode { confidence: 0.0, ..last.clone() });
+        let last_mode = modes.last().expect("modes() refuses an empty list").clone();
+        modes.resize_with(num_modes, || predictions::Mode { confidence: 0.0, ..last_mode.clone() });
 
         let tracks = ground_truth::tracks(scene);
         let object_type = agents
