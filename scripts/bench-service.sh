@@ -27,21 +27,23 @@ stage_means() { # mean seconds per stage from the Prometheus histograms
       /^air2_stage_duration_seconds_count/ { match($0, /stage="[a-z_]+"/); s=substr($0, RSTART+7, RLENGTH-8); cnt[s]=$2 }
       END { printf "{"; sep=""; for (s in sum) { printf "%s\"%s_ms\": %.3f", sep, s, 1000*sum[s]/cnt[s]; sep=", " } print "}" }'
 }
-VARIANTS=${VARIANTS:-"default batching_off delay_500us spinning_on sessions_2"}
+VARIANTS=${VARIANTS:-"default womd batching_on delay_500us spinning_on sessions_2"}
 for variant in $VARIANTS; do
     case $variant in
-        default) envs=(AIR2__BATCHING__ENABLED=true) ;;
+        default|womd) envs=() ;;
+        batching_on) envs=(AIR2__BATCHING__ENABLED=true) ;;
         batching_off) envs=(AIR2__BATCHING__ENABLED=false) ;;
-        delay_500us) envs=(AIR2__BATCHING__MAX_BATCH_DELAY_US=500) ;;
-        delay_0) envs=(AIR2__BATCHING__MAX_BATCH_DELAY_US=0) ;;
+        delay_500us) envs=(AIR2__BATCHING__ENABLED=true AIR2__BATCHING__MAX_BATCH_DELAY_US=500) ;;
         spinning_on) envs=(AIR2__MODELS__SPINNING=true) ;;
         sessions_2) envs=(AIR2__MODELS__SESSIONS=2) ;;
         *) echo "unknown variant $variant" >&2; exit 2 ;;
     esac
     for c in 1 4 16; do
+        form=()
+        [ "$variant" = womd ] && form=(--womd)
         run_server "$variant" "${envs[@]}"
-        $BIN loadtest --addr 127.0.0.1:$PORT --scenarios "$SCEN" --concurrency "$c" --duration 2 --json >/dev/null  # warm
-        r=$($BIN loadtest --addr 127.0.0.1:$PORT --scenarios "$SCEN" --concurrency "$c" --duration "$SECS" --json)
+        $BIN loadtest --addr 127.0.0.1:$PORT --scenarios "$SCEN" "${form[@]}" --concurrency "$c" --duration 2 --json >/dev/null  # warm
+        r=$($BIN loadtest --addr 127.0.0.1:$PORT --scenarios "$SCEN" "${form[@]}" --concurrency "$c" --duration "$SECS" --json)
         echo "{\"variant\": \"$variant\", \"c\": $c, \"stages\": $(stage_means), \"loadtest\": $r}"
         kill -TERM $SERVER; wait $SERVER || true
     done

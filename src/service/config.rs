@@ -115,13 +115,17 @@ pub struct BatchingConfig {
     pub enabled: bool,
     /// Most images in one call (a pair is 2 images).
     pub max_batch_size: usize,
-    /// Longest a request waits for others to join its batch (microseconds).
+    /// Longest a request waits for others to join its batch (microseconds);
+    /// 0 = greedy: take what queued while the session was busy, never wait.
     pub max_batch_delay_us: u64,
 }
 
 impl Default for BatchingConfig {
+    /// Off by default: on this project's 2-core CPU batching lowered
+    /// throughput (README, "Service benchmarks"); ONNX Runtime already uses
+    /// every core for one pair. Turn it on for accelerators or many cores.
     fn default() -> Self {
-        Self { enabled: true, max_batch_size: 8, max_batch_delay_us: 500 }
+        Self { enabled: false, max_batch_size: 8, max_batch_delay_us: 0 }
     }
 }
 
@@ -230,7 +234,7 @@ mod tests {
         let f = dir.path().join("air2.toml");
         std::fs::write(
             &f,
-            "[server]\naddr = \"127.0.0.1:6000\"\nmax_queued_requests = 5\n[batching]\nenabled = false\n",
+            "[server]\naddr = \"127.0.0.1:6000\"\nmax_queued_requests = 5\n[batching]\nenabled = true\n",
         )
         .unwrap();
         let env: HashMap<String, String> = [
@@ -244,7 +248,7 @@ mod tests {
         let c = Config::load_with_env(Some(&f), Some(env)).unwrap();
         assert_eq!(c.server.addr.to_string(), "127.0.0.1:7000", "environment beats file");
         assert_eq!(c.server.max_queued_requests, 5, "file beats defaults");
-        assert!(!c.batching.enabled);
+        assert!(c.batching.enabled, "the file turns batching on");
         assert_eq!(c.models.air2, [PathBuf::from("a.onnx"), PathBuf::from("b.onnx")]);
         assert_eq!(c.limits.max_agents, 12);
         assert_eq!(c.server.metrics_addr, ServerConfig::default().metrics_addr, "untouched keys keep defaults");
