@@ -123,6 +123,13 @@ pub fn load_backend(
     Ok((metadata, OrtBackend::new(session, expected)))
 }
 
+/// The contract of an exported model of either kind (opens a session).
+pub fn read_metadata(bytes: &[u8], opts: &SessionOptions) -> Result<ModelMetadata, InferenceError> {
+    let session = session_from_memory(bytes, opts)?;
+    let json = session.metadata().map_err(|e| InferenceError::Run(e.to_string()))?.custom(METADATA_KEY);
+    Ok(ModelMetadata::from_json(json.as_deref())?)
+}
+
 fn world_trajectory(frame: &AgentFrame, flat: &[f32]) -> Vec<[f64; 2]> {
     (0..FUTURE_STEPS).map(|t| frame.to_world([flat[2 * t], flat[2 * t + 1]])).collect()
 }

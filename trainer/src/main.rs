@@ -4,6 +4,7 @@
 //! can inspect scenario files.
 
 mod anchors_cmd;
+mod eval;
 mod examples;
 mod joint;
 mod model;
@@ -94,6 +95,23 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Evaluate the baselines and the models of a folder on a TFRecord of
+    /// scenarios (each one's objects_of_interest pair) through the serving
+    /// pipeline; writes OUT/<method>.predictions.json, metrics.json and
+    /// metrics.md.
+    Eval {
+        /// Folder with one AIR model and one or more AIR² models (*.onnx).
+        #[arg(long)]
+        models: PathBuf,
+        /// TFRecord of WOMD `Scenario`s.
+        #[arg(long)]
+        scenarios: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Requests in flight at once (default: 2 per core).
+        #[arg(long)]
+        concurrency: Option<usize>,
+    },
     /// Score joint predictions with the official WOMD interaction metrics
     /// (minADE, minFDE, miss rate, overlap rate, mAP per type and horizon);
     /// prints the metrics JSON.
@@ -168,6 +186,12 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Export { run, out } => train::export_run(&run, &out),
+        Command::Eval { models, scenarios, out, concurrency } => eval::run(&eval::EvalArgs {
+            models,
+            scenarios,
+            out,
+            concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
+        }),
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
         Command::Anchors { shards, out, png, seed } => {
             let (set, sizes) = anchors_cmd::fit(&shards, seed)?;

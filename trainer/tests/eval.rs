@@ -1,0 +1,52 @@
+//! `air2-train eval` on the fixture with the built-in models: every method's
+//! predictions file is written in the metrics' JSON format and scores to
+//! what metrics.json says; an ensemble of one model twice scores like it.
+
+use std::process::Command;
+
+use air2::motion_metrics::{MetricsConfig, Predictions, load_scenes, score};
+
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/intersections.tfrecord");
+const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
+
+#[test]
+fn eval_writes_scoreable_predictions_for_every_method() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    std::fs::copy(format!("{MODELS}/air.onnx"), models.join("air.onnx")).unwrap();
+    std::fs::copy(format!("{MODELS}/air2.onnx"), models.join("air2-a.onnx")).unwrap();
+    std::fs::copy(format!("{MODELS}/air2.onnx"), models.join("air2-b.onnx")).unwrap();
+    let out = dir.path().join("eval");
+    let o = Command::new(env!("CARGO_BIN_EXE_air2-train"))
+        .args(["eval", "--scenarios", FIXTURE, "--concurrency", "2", "--models"])
+        .arg(&models)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let scenes = load_scenes(FIXTURE).unwrap();
+    for method in ["const_velocity", "marginal_product", "air2", "ensemble"] {
+        let p = Predictions::load(out.join(format!("{method}.predictions.json"))).unwrap();
+        assert_eq!(p.scenarios.len(), 2, "{method}");
+        for s in &p.scenarios {
+            assert_eq!(s.modes.len(), 6, "{method}");
+            assert!(s.modes.windows(2).all(|w| w[0].confidence >= w[1].confidence), "{method}: sorted");
+            assert!(s.modes.iter().all(|m| m.trajectories.len() == 2 && m.trajectories.iter().all(|t| t.len() == 80)));
+        }
+        let report = score(&scenes, &p, &MetricsConfig::default()).unwrap();
+        let written = metrics[method]["mAP_averaged"].as_f64().unwrap();
+        assert!((report.map_averaged - written).abs() < 1e-12, "{method}: {} vs {written}", report.map_averaged);
+    }
+    let (a, e) = (&metrics["air2"], &metrics["ensemble"]);
+    for k in ["mAP_averaged"] {
+        assert!((a[k].as_f64().unwrap() - e[k].as_f64().unwrap()).abs() < 1e-6, "an ensemble of one model twice");
+    }
+    let md = std::fs::read_to_string(out.join("metrics.md")).unwrap();
+    for method in ["const_velocity", "marginal_product", "air2", "ensemble"] {
+        assert!(md.contains(&format!("| `{method}` |")), "{md}");
+    }
+}
