@@ -42,8 +42,9 @@ fn eval_writes_scoreable_predictions_for_every_method() {
         assert!((report.map_averaged - written).abs() < 1e-12, "{method}: {} vs {written}", report.map_averaged);
     }
     let (a, e) = (&metrics["air2"], &metrics["ensemble"]);
-    for k in ["mAP_averaged"] {
-        assert!((a[k].as_f64().unwrap() - e[k].as_f64().unwrap()).abs() < 1e-6, "an ensemble of one model twice");
+    for k in ["minADE", "minFDE", "MissRate", "OverlapRate", "mAP"] {
+        let (x, y) = (&a["average_over_present_breakdowns"][k], &e["average_over_present_breakdowns"][k]);
+        assert!((x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-6, "{k}: an ensemble of one model twice");
     }
     let md = std::fs::read_to_string(out.join("metrics.md")).unwrap();
     for method in ["const_velocity", "marginal_product", "air2", "ensemble"] {
