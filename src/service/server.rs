@@ -52,8 +52,8 @@ pub enum ServeError {
     Tls(String),
     #[error("gRPC server: {0}")]
     Transport(#[from] tonic::transport::Error),
-    #[error("metrics server: {0}")]
-    Metrics(std::io::Error),
+    #[error("{0}")]
+    Internal(String),
 }
 
 /// An ONNX model's bytes and where they came from (for errors and logs).
@@ -225,16 +225,15 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
     health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
-    let reflection_v1 = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServeError::Tls(format!("reflection: {e}")))?;
-    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()
-        .map_err(|e| ServeError::Tls(format!("reflection: {e}")))?;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_err = |e: tonic_reflection::server::Error| ServeError::Internal(format!("reflection: {e}"));
+    // Both versions: grpcurl 1.8 speaks v1alpha, newer clients v1.
+    let reflection_v1 = reflection().build_v1().map_err(reflection_err)?;
+    let reflection_v1alpha = reflection().build_v1alpha().map_err(reflection_err)?;
 
     let state = Arc::new(State::default());
     let service = PredictionServiceServer::new(Service::new(state.clone()))
@@ -275,7 +274,7 @@ pub async fn serve(
         load_pipeline(&cfg_load, &sources)
     })
     .await
-    .unwrap_or_else(|e| Err(ServeError::Tls(format!("model loading panicked: {e}"))));
+    .unwrap_or_else(|e| Err(ServeError::Internal(format!("model loading panicked: {e}"))));
     let pipeline = match loaded {
         Ok(p) => p,
         Err(e) => {
@@ -292,7 +291,7 @@ pub async fn serve(
     tokio::select! {
         r = &mut server => {
             // The server stopped by itself (e.g. the listener failed).
-            return r.map_err(|e| ServeError::Tls(format!("server task: {e}")))?.map_err(ServeError::from);
+            return r.map_err(|e| ServeError::Internal(format!("server task: {e}")))?.map_err(ServeError::from);
         }
         _ = shutdown => {}
     }
@@ -327,7 +326,7 @@ pub async fn serve(
     }
     match drained {
         Ok(Some(r)) => {
-            r.map_err(|e| ServeError::Tls(format!("server task: {e}")))??;
+            r.map_err(|e| ServeError::Internal(format!("server task: {e}")))??;
             tracing::info!("drained; exiting");
         }
         Ok(None) => {
