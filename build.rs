@@ -52,6 +52,8 @@ fn compile_protos() {
     // The encoded descriptor set feeds gRPC server reflection.
     fs::write(out.join("air2_descriptor.bin"), fds.encode_to_vec()).unwrap();
     tonic_prost_build::configure()
+        // INVALID_ARGUMENT for requests that do not decode (see the module).
+        .codec_path("crate::service::codec::ApiCodec")
         .build_server(true)
         .build_client(true)
         .compile_fds(fds)

@@ -102,6 +102,8 @@ pub enum ContractError {
     Mismatch(String),
     #[error("model metadata: {0}")]
     Raster(#[from] RasterError),
+    #[error("not an ONNX model file: {0}")]
+    NotOnnx(String),
 }
 
 impl ModelMetadata {
@@ -132,6 +134,15 @@ impl ModelMetadata {
         let m: ModelMetadata = serde_json::from_str(json.ok_or(ContractError::Missing)?)?;
         m.check()?;
         Ok(m)
+    }
+
+    /// Reads and checks the contract of an ONNX model file without opening
+    /// an ONNX Runtime session (for tools and fuzz targets that never run it).
+    pub fn from_onnx(bytes: &[u8]) -> Result<Self, ContractError> {
+        use prost::Message;
+        let model = crate::proto::onnx::ModelProto::decode(bytes).map_err(|e| ContractError::NotOnnx(e.to_string()))?;
+        let json = model.metadata_props.iter().find(|p| p.key.as_deref() == Some(METADATA_KEY));
+        Self::from_json(json.and_then(|p| p.value.as_deref()))
     }
 
     /// Refuses what this build cannot feed or decode.
@@ -213,5 +224,15 @@ mod tests {
         let mut extra: serde_json::Value = serde_json::from_str(&ok.to_json()).unwrap();
         extra["surprise"] = 1.into();
         assert!(ModelMetadata::from_json(Some(&extra.to_string())).is_err(), "unknown keys are refused");
+    }
+
+    #[test]
+    fn the_contract_is_read_from_onnx_bytes_without_a_session() {
+        use crate::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+        assert_eq!(ModelMetadata::from_onnx(DEFAULT_AIR).unwrap().kind, ModelKind::Air);
+        assert_eq!(ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap().kind, ModelKind::Air2);
+        assert!(matches!(ModelMetadata::from_onnx(b"\xff\xff not onnx"), Err(ContractError::NotOnnx(_))));
+        let no_contract = crate::onnx::GraphBuilder::new("g").finish("test", &[]);
+        assert!(matches!(ModelMetadata::from_onnx(&no_contract), Err(ContractError::Missing)));
     }
 }

@@ -17,6 +17,7 @@ pub mod contract;
 pub mod features;
 pub mod fixture;
 pub mod frame;
+pub mod fuzz_checks;
 pub mod inference;
 pub mod loadtest;
 pub mod motion_metrics;

@@ -228,11 +228,18 @@ pub struct RunConfig {
     /// the schedule), so the bound protects the client's memory without
     /// hiding a slow server.
     pub max_in_flight: usize,
+    /// With [`Stop::Duration`]: when the load ends, send one request at a
+    /// time until one succeeds and report how long that took
+    /// ([`Report::recovery_ms`]). Probes are not counted in the tallies.
+    pub recovery_probe: bool,
 }
+
+/// Probing for recovery gives up after this long.
+const RECOVERY_LIMIT: Duration = Duration::from_secs(30);
 
 impl RunConfig {
     pub fn new(load: Load, stop: Stop) -> Self {
-        Self { load, stop, timeout: None, max_in_flight: 10_000 }
+        Self { load, stop, timeout: None, max_in_flight: 10_000, recovery_probe: false }
     }
 
     fn check(&self) -> Result<(), LoadTestError> {
@@ -254,6 +261,9 @@ impl RunConfig {
         }
         if self.max_in_flight == 0 {
             return bad("max_in_flight must be at least 1".into());
+        }
+        if self.recovery_probe && !matches!(self.stop, Stop::Duration(_)) {
+            return bad("the recovery probe needs a duration (it starts when the load ends)".into());
         }
         Ok(())
     }
@@ -329,7 +339,11 @@ pub struct LatencySummary {
 /// - `throughput_rps`: `ok / elapsed_s`;
 /// - `latency_ms`: `{min, mean, p50, p90, p99, max}` over the successful
 ///   requests (HDR histogram, 3 significant digits), or `null` when none
-///   succeeded. Open loop: measured from each request's scheduled start.
+///   succeeded. Open loop: measured from each request's scheduled start;
+/// - `recovery_ms`: with the recovery probe, the time from the end of the
+///   load (the configured duration) to the first successful answer of
+///   requests sent one at a time from then on; `null` without the probe or
+///   when none succeeded within 30 s.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
     pub method: Method,
@@ -347,6 +361,7 @@ pub struct Report {
     pub elapsed_s: f64,
     pub throughput_rps: f64,
     pub latency_ms: Option<LatencySummary>,
+    pub recovery_ms: Option<f64>,
     /// The successful requests' latencies in microseconds, for other
     /// quantiles.
     #[serde(skip)]
@@ -396,6 +411,9 @@ impl fmt::Display for Report {
         }
         for (code, n) in &self.errors_by_code {
             writeln!(f, "{:<14} {code} {n}", "error")?;
+        }
+        if let Some(r) = self.recovery_ms {
+            writeln!(f, "{:<14} first success {r:.1} ms after the load ended", "recovery")?;
         }
         Ok(())
     }
@@ -535,6 +553,24 @@ pub async fn run(channel: Channel, workload: &Workload, config: &RunConfig) -> R
         tally: Mutex::new(Tally::new()),
     });
     let start = Instant::now();
+    let probe = match (config.recovery_probe, config.stop) {
+        (true, Stop::Duration(d)) => {
+            let sender = sender.clone();
+            Some(tokio::spawn(async move {
+                let load_end = start + d;
+                tokio::time::sleep_until(load_end).await;
+                while load_end.elapsed() < RECOVERY_LIMIT {
+                    let body = sender.requests[0].clone();
+                    if call(sender.grpc.clone(), sender.method, body).await.is_ok() {
+                        return Some(load_end.elapsed().as_secs_f64() * 1000.0);
+                    }
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
+                None
+            }))
+        }
+        _ => None,
+    };
     let mut tasks = JoinSet::new();
     match config.load {
         Load::Concurrency(n) => {
@@ -588,6 +624,10 @@ pub async fn run(channel: Channel, workload: &Workload, config: &RunConfig) -> R
         propagate_panic(r);
     }
     let elapsed_s = start.elapsed().as_secs_f64();
+    let recovery_ms = match probe {
+        Some(p) => p.await.unwrap_or_else(|e| std::panic::resume_unwind(e.into_panic())),
+        None => None,
+    };
 
     let tally = std::mem::replace(&mut *sender.tally.lock().expect("no panic while holding the tally"), Tally::new());
     let errors: u64 = tally.errors.values().sum();
@@ -625,6 +665,7 @@ pub async fn run(channel: Channel, workload: &Workload, config: &RunConfig) -> R
         elapsed_s,
         throughput_rps: if elapsed_s > 0.0 { tally.ok as f64 / elapsed_s } else { 0.0 },
         latency_ms,
+        recovery_ms,
         latency_us: tally.latency_us,
     })
 }

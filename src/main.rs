@@ -157,6 +157,10 @@ struct LoadtestArgs {
     /// Which RPC to load.
     #[arg(long, value_enum, default_value = "interaction")]
     method: LoadMethod,
+    /// When the duration ends, send one request at a time until one succeeds
+    /// and report how long recovery took.
+    #[arg(long, conflicts_with = "requests")]
+    recovery_probe: bool,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -223,6 +227,7 @@ fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
     };
     let mut config = RunConfig::new(load, stop);
     config.timeout = args.timeout_ms.map(std::time::Duration::from_millis);
+    config.recovery_probe = args.recovery_probe;
     let options = RequestOptions {
         method: match args.method {
             LoadMethod::Interaction => Method::Interaction,

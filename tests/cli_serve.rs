@@ -130,3 +130,70 @@ fn grpcurl_lists_describes_and_calls_through_reflection() {
     let health = run(&[&s.addr, "grpc.health.v1.Health/Check"]);
     assert!(health.contains("SERVING"), "{health}");
 }
+
+/// SIGTERM while 8 clients keep the server busy: every request the server
+/// had accepted is answered OK; requests sent after the signal may only be
+/// refused as never sent (UNAVAILABLE: connection refused, or the channel's
+/// connection closed before the request was written), never half-served.
+#[test]
+fn sigterm_under_load_loses_no_accepted_request() {
+    use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
+    use std::sync::{Arc, Mutex};
+
+    let mut s = start(&[]);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let url = format!("http://{}", s.addr);
+    let channel = rt.block_on(tonic::transport::Channel::from_shared(url).unwrap().connect()).unwrap();
+    let record = support::womd_records().remove(0);
+    // (sent, answered, code) of every request.
+    let log: Arc<Mutex<Vec<(Instant, Instant, tonic::Code)>>> = Arc::default();
+    let workers: Vec<_> = (0..8)
+        .map(|_| {
+            let (mut c, log, req) =
+                (PredictionServiceClient::new(channel.clone()), log.clone(), support::womd_request(&record));
+            rt.spawn(async move {
+                loop {
+                    let sent = Instant::now();
+                    let code = match c.predict_interaction(req.clone()).await {
+                        Ok(_) => tonic::Code::Ok,
+                        // hyper's "canceled: connection closed": the request
+                        // was queued on a connection that closed before it
+                        // was written, so the server never saw it.
+                        Err(e)
+                            if e.code() == tonic::Code::Cancelled && format!("{e:?}").contains("connection closed") =>
+                        {
+                            tonic::Code::Unavailable
+                        }
+                        Err(e) => e.code(),
+                    };
+                    log.lock().unwrap().push((sent, Instant::now(), code));
+                    if code != tonic::Code::Ok {
+                        return;
+                    }
+                }
+            })
+        })
+        .collect();
+    std::thread::sleep(Duration::from_secs(2));
+    let term = Instant::now();
+    assert!(Command::new("kill").args(["-TERM", &s.child.id().to_string()]).status().unwrap().success());
+    for w in workers {
+        rt.block_on(w).unwrap();
+    }
+    let status = s.child.wait().unwrap();
+    assert!(status.success(), "exit status {status:?}");
+    let log = log.lock().unwrap();
+    let in_flight = log.iter().filter(|(sent, done, _)| *sent < term && *done > term).count();
+    let before: Vec<_> = log.iter().filter(|(sent, _, _)| *sent < term).collect();
+    let lost: Vec<_> = before.iter().filter(|(_, _, c)| *c != tonic::Code::Ok).collect();
+    assert!(lost.is_empty(), "{} of {} requests sent before SIGTERM failed: {lost:?}", lost.len(), before.len());
+    assert!(in_flight >= 1, "the signal came while requests were in flight");
+    for (sent, _, code) in log.iter().filter(|(sent, _, _)| *sent >= term) {
+        assert!(
+            matches!(code, tonic::Code::Ok | tonic::Code::Unavailable),
+            "a request sent {:?} after SIGTERM got {code:?}",
+            sent.duration_since(term)
+        );
+    }
+    eprintln!("{} requests before SIGTERM ({in_flight} in flight at the signal), all OK", before.len());
+}

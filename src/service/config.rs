@@ -39,6 +39,11 @@ pub struct ServerConfig {
     /// Requests admitted but waiting for a pipeline slot; beyond this the
     /// server answers RESOURCE_EXHAUSTED at once.
     pub max_queued_requests: usize,
+    /// Longest a request waits in that queue for a pipeline slot before it
+    /// is shed with RESOURCE_EXHAUSTED (milliseconds; 0 = no limit). Under
+    /// overload this, not the queue length, bounds the latency of the
+    /// requests that are served.
+    pub max_queue_wait_ms: u64,
     /// Threads that decode, validate and rasterize (blocking pool, never the
     /// async runtime's threads). 0 = the number of cores.
     pub raster_workers: usize,
@@ -59,6 +64,7 @@ impl Default for ServerConfig {
             max_message_bytes: 32 << 20,
             max_concurrent_requests: 8,
             max_queued_requests: 64,
+            max_queue_wait_ms: 0,
             raster_workers: 0,
             max_motion_agents: 64,
             drain_timeout_s: 20.0,

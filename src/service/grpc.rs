@@ -111,7 +111,7 @@ fn status(e: PipelineError) -> Status {
     let msg = e.to_string();
     match e {
         PipelineError::Invalid(_) | PipelineError::InvalidField { .. } => Status::invalid_argument(msg),
-        PipelineError::Overloaded(_) => Status::resource_exhausted(msg),
+        PipelineError::Overloaded(_) | PipelineError::QueueTimeout(_) => Status::resource_exhausted(msg),
         PipelineError::DeadlineExceeded => Status::deadline_exceeded(msg),
         PipelineError::Internal(_) => Status::internal(msg),
     }

@@ -10,6 +10,7 @@
 //! outputs back along the same path.
 
 pub mod batcher;
+pub mod codec;
 pub mod config;
 pub mod grpc;
 pub mod pipeline;

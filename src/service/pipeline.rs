@@ -39,6 +39,8 @@ pub enum PipelineError {
     InvalidField { field: &'static str, reason: String },
     #[error("overloaded: {0} requests queued; retry with backoff")]
     Overloaded(usize),
+    #[error("overloaded: no pipeline slot within {0} ms; retry with backoff")]
+    QueueTimeout(u64),
     #[error("deadline exceeded")]
     DeadlineExceeded,
     #[error("{0}")]
@@ -72,6 +74,8 @@ pub struct PipelineLimits {
     pub scene: Limits,
     pub max_concurrent: usize,
     pub max_queued: usize,
+    /// Longest wait for a pipeline slot; `None`: as long as it takes.
+    pub max_queue_wait: Option<std::time::Duration>,
     pub raster_workers: usize,
     /// Images per inference call a motion request is cut into.
     pub motion_chunk: usize,
@@ -108,11 +112,85 @@ impl Drop for Slot {
     }
 }
 
-struct Prepared {
-    scene: Arc<Scene>,
+/// The CPU stage of an interaction request, before any model runs.
+pub struct PreparedInteraction {
+    pub scene: Scene,
+    pub pair: [usize; 2],
+    /// AIR rows of both agents (re-rasterized mode) or the AIR² rows (green).
+    pub rows: Rows,
+    /// Both agents' base images (re-rasterized mode), else empty.
+    pub bases: Vec<crate::raster::Raster>,
+}
+
+/// Decodes, validates and rasterizes an interaction request: everything a
+/// client's bytes reach before inference. Pure and synchronous, so the
+/// fuzz targets (`fuzz/`) drive exactly what the server runs.
+pub fn prepare_interaction(
+    req: &api::PredictInteractionRequest,
+    air: &AirSpec,
+    joint: &JointSpec,
+    limits: &Limits,
+) -> Result<PreparedInteraction, PipelineError> {
+    let scene = Scene::from_input(req.scene.as_ref(), limits, "scene")?;
+    let pair = if req.agent_ids.is_empty() && !scene.objects_of_interest.is_empty() {
+        scene.resolve_pair(&scene.objects_of_interest, "scene.womd_scenario.objects_of_interest")?
+    } else {
+        scene.resolve_pair(&req.agent_ids, "agent_ids")?
+    };
+    let (rows, bases) = if joint.raster_mode() == RasterMode::Rerasterized {
+        air.rows(&scene, &pair)?
+    } else {
+        (joint.rows(&scene, pair, None)?, Vec::new())
+    };
+    Ok(PreparedInteraction { scene, pair, rows, bases })
+}
+
+/// The AIR² rows of a re-rasterized pair: each agent's base image with the
+/// partner's top-1 AIR future (from `air_out`) drawn on.
+pub fn rerasterize(
+    air: &AirSpec,
+    joint: &JointSpec,
+    scene: &Scene,
     pair: [usize; 2],
-    rows: Rows,
-    bases: Vec<crate::raster::Raster>,
+    bases: &[crate::raster::Raster],
+    air_out: &Outputs,
+) -> Result<Rows, PipelineError> {
+    let m = air.decode(scene, &pair, air_out);
+    let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
+    Ok(joint.rows(scene, pair, Some((bases, futures)))?)
+}
+
+/// Decodes, validates and rasterizes a motion request: the scene, the
+/// agents to predict and their AIR rows in chunks of `chunk` images.
+pub fn prepare_motion(
+    req: &api::PredictMotionRequest,
+    air: &AirSpec,
+    limits: &Limits,
+    max_agents: usize,
+    chunk: usize,
+) -> Result<(Scene, Vec<usize>, Vec<Rows>), PipelineError> {
+    let scene = Scene::from_input(req.scene.as_ref(), limits, "scene")?;
+    let targets = if req.agent_ids.is_empty() && !scene.tracks_to_predict.is_empty() {
+        scene.resolve_targets(&scene.tracks_to_predict, "scene.womd_scenario.tracks_to_predict")?
+    } else if req.agent_ids.is_empty() {
+        return Err(PipelineError::InvalidField {
+            field: "agent_ids",
+            reason: "must name at least one agent (or send a WOMD scenario with tracks_to_predict)".into(),
+        });
+    } else {
+        scene.resolve_targets(&req.agent_ids, "agent_ids")?
+    };
+    if targets.len() > max_agents {
+        return Err(PipelineError::InvalidField {
+            field: "scene.womd_scenario.tracks_to_predict",
+            reason: format!("at most {max_agents} agents per request, got {}", targets.len()),
+        });
+    }
+    let mut chunks = Vec::new();
+    for c in targets.chunks(chunk.max(1)) {
+        chunks.push(air.rows(&scene, c)?.0);
+    }
+    Ok((scene, targets, chunks))
 }
 
 impl Pipeline {
@@ -138,9 +216,17 @@ impl Pipeline {
             self.admitted.clone().try_acquire_owned().map_err(|_| PipelineError::Overloaded(self.limits.max_queued))?;
         let started = Instant::now();
         metrics::gauge!("air2_queued_requests").increment(1.0);
-        let running = self.running.clone().acquire_owned().await;
+        let running = self.running.clone().acquire_owned();
+        let running = match self.limits.max_queue_wait {
+            None => Ok(running.await),
+            Some(limit) => tokio::time::timeout(limit, running).await,
+        };
         metrics::gauge!("air2_queued_requests").decrement(1.0);
-        let running = running.map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
+        let running = running
+            .map_err(
+                |_| PipelineError::QueueTimeout(self.limits.max_queue_wait.unwrap_or_default().as_millis() as u64),
+            )?
+            .map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
         telemetry::observe_stage("admission", started.elapsed());
         metrics::gauge!("air2_in_flight_requests").increment(1.0);
         Ok(Slot { _admitted: admitted, _running: running })
@@ -186,30 +272,14 @@ impl Pipeline {
 
         let (scene_limits, air, joint) = (self.limits.scene.clone(), self.air.spec.clone(), self.joint[0].spec.clone());
         let rerasterized = joint.raster_mode() == RasterMode::Rerasterized;
-        let prepared = self
-            .blocking("raster", move || {
-                let scene = Scene::from_input(req.scene.as_ref(), &scene_limits, "scene")?;
-                let pair = if req.agent_ids.is_empty() && !scene.objects_of_interest.is_empty() {
-                    scene.resolve_pair(&scene.objects_of_interest, "scene.womd_scenario.objects_of_interest")?
-                } else {
-                    scene.resolve_pair(&req.agent_ids, "agent_ids")?
-                };
-                let (rows, bases) =
-                    if rerasterized { air.rows(&scene, &pair)? } else { (joint.rows(&scene, pair, None)?, Vec::new()) };
-                Ok(Prepared { scene: Arc::new(scene), pair, rows, bases })
-            })
-            .await?;
-        let Prepared { scene, pair, rows, bases } = prepared;
+        let prepared = self.blocking("raster", move || prepare_interaction(&req, &air, &joint, &scene_limits)).await?;
+        let PreparedInteraction { scene, pair, rows, bases } = prepared;
+        let scene = Arc::new(scene);
 
         let joint_rows = if rerasterized {
             let out = self.air.batcher.submit(rows, deadline).await?;
             let (air, joint, scene) = (self.air.spec.clone(), self.joint[0].spec.clone(), scene.clone());
-            self.blocking("raster", move || {
-                let m = air.decode(&scene, &pair, &out);
-                let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
-                Ok(joint.rows(&scene, pair, Some((&bases, futures)))?)
-            })
-            .await?
+            self.blocking("raster", move || rerasterize(&air, &joint, &scene, pair, &bases, &out)).await?
         } else {
             rows
         };
@@ -261,29 +331,10 @@ impl Pipeline {
         let (scene_limits, air, max_agents) =
             (self.limits.scene.clone(), self.air.spec.clone(), self.limits.max_motion_agents);
         let chunk = self.limits.motion_chunk.max(1);
+        let max_modes = if req.max_modes == 0 { K } else { req.max_modes as usize };
         let (scene, targets, chunks) = self
             .blocking("raster", move || {
-                let scene = Scene::from_input(req.scene.as_ref(), &scene_limits, "scene")?;
-                let targets = if req.agent_ids.is_empty() && !scene.tracks_to_predict.is_empty() {
-                    scene.resolve_targets(&scene.tracks_to_predict, "scene.womd_scenario.tracks_to_predict")?
-                } else if req.agent_ids.is_empty() {
-                    return Err(PipelineError::InvalidField {
-                        field: "agent_ids",
-                        reason: "must name at least one agent (or send a WOMD scenario with tracks_to_predict)".into(),
-                    });
-                } else {
-                    scene.resolve_targets(&req.agent_ids, "agent_ids")?
-                };
-                if targets.len() > max_agents {
-                    return Err(PipelineError::InvalidField {
-                        field: "scene.womd_scenario.tracks_to_predict",
-                        reason: format!("at most {max_agents} agents per request, got {}", targets.len()),
-                    });
-                }
-                let mut chunks = Vec::new();
-                for c in targets.chunks(chunk) {
-                    chunks.push(air.rows(&scene, c)?.0);
-                }
+                let (scene, targets, chunks) = prepare_motion(&req, &air, &scene_limits, max_agents, chunk)?;
                 Ok((Arc::new(scene), targets, chunks))
             })
             .await?;
@@ -297,7 +348,6 @@ impl Pipeline {
             waited += w.elapsed();
             marginals.extend(self.air.spec.decode(&scene, agents, &out));
         }
-        let max_modes = if req.max_modes == 0 { K } else { req.max_modes as usize };
         let agents =
             targets.iter().zip(&marginals).map(|(&a, m)| agent_prediction(scene.agents[a].id, m, max_modes)).collect();
         telemetry::observe_stage("postprocess", t0.elapsed().saturating_sub(waited));
