@@ -291,6 +291,26 @@ async fn womd_form_and_motion_method() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_recovery_probe_times_the_first_success_after_the_load() {
+    let fake = Fake::new(DELAY);
+    let addr = serve(fake.clone());
+    let w = workload(SceneForm::Snapshot, Method::Interaction);
+    let config = RunConfig {
+        recovery_probe: true,
+        ..RunConfig::new(Load::Rate(100.0), Stop::Duration(Duration::from_millis(500)))
+    };
+    let r = run(addr, &w, config).await;
+    assert_eq!(r.requests, 50, "probes are not counted");
+    let recovery = r.recovery_ms.expect("the fake answers");
+    // At least one call of the fake's delay; at most a shed call and a retry.
+    assert!(recovery >= DELAY.as_secs_f64() * 1000.0 && recovery < 500.0, "{recovery} ms");
+    assert!(fake.calls() > 50, "the probe called the server");
+    assert!(r.to_string().contains("recovery"), "{r}");
+    let plain = run(addr, &w, RunConfig::new(Load::Rate(100.0), Stop::Duration(Duration::from_millis(100)))).await;
+    assert!(plain.recovery_ms.is_none());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn json_report_has_the_documented_fields() {
     let fake = Fake::new(DELAY);
     let addr = serve(fake.clone());
@@ -314,6 +334,7 @@ async fn json_report_has_the_documented_fields() {
         "elapsed_s",
         "throughput_rps",
         "latency_ms",
+        "recovery_ms",
     ];
     assert_eq!(keys, documented.into_iter().collect());
     assert_eq!(j["method"], "interaction");
@@ -350,6 +371,7 @@ async fn bad_runs_and_unreachable_servers_are_errors() {
         RunConfig::new(Load::Rate(f64::NAN), Stop::Requests(1)),
         RunConfig::new(Load::Concurrency(1), Stop::Requests(0)),
         RunConfig::new(Load::Concurrency(1), Stop::Duration(Duration::ZERO)),
+        RunConfig { recovery_probe: true, ..RunConfig::new(Load::Concurrency(1), Stop::Requests(5)) },
     ] {
         let err = loadtest::run(channel.clone(), &w, &config).await.unwrap_err();
         assert!(matches!(err, LoadTestError::Config(_)), "{config:?}: {err}");

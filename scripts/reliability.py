@@ -1,0 +1,186 @@
+#!/usr/bin/env python3
+"""Overload and soak runs of `air2 serve`, driven by `air2 loadtest`.
+
+Starts the release binary on loopback ports, then:
+
+1. capacity: closed loop at --capacity-concurrency for --capacity-seconds;
+   capacity C = successful requests per second;
+2. unloaded latency: open loop at 10% of C;
+3. overload: open loop at --overload-factor x C for --overload-seconds, with
+   the load tester's recovery probe: the server must keep running, shed with
+   RESOURCE_EXHAUSTED only, keep the p99 of the requests it accepts within
+   2x the unloaded p99, and answer again within 1 s of the load ending;
+4. soak: open loop at --soak-fraction x C for --soak-seconds, the server's
+   resident memory read from /proc every 5 s: no error responses, and the
+   RSS at the end within 5% of the RSS after --warmup-seconds.
+
+Writes every load-test report and the RSS series to --out (JSON) and prints a
+summary table; exits non-zero when a goal is missed. Needs
+`cargo build --release` first. Standard library only.
+
+    python3 scripts/reliability.py                        # the full run, ~14 min
+    python3 scripts/reliability.py --soak-seconds 60      # a quick look
+
+The load tester shares the machine with the server, so on a 2-core machine
+the client's own CPU use is part of what the server competes with.
+"""
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = ROOT / "target" / "release" / "air2"
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_mb(pid):
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS")
+
+
+def loadtest(addr, scenarios, *args):
+    cmd = [str(BIN), "loadtest", "--addr", addr, "--scenarios", str(scenarios), "--json", *map(str, args)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", default=ROOT / "tests" / "fixtures" / "intersections.tfrecord")
+    ap.add_argument("--out", default=ROOT / "out" / "reliability")
+    ap.add_argument("--capacity-concurrency", type=int, default=4)
+    ap.add_argument("--capacity-seconds", type=float, default=20)
+    ap.add_argument("--unloaded-seconds", type=float, default=20)
+    ap.add_argument("--overload-factor", type=float, default=4.0)
+    ap.add_argument("--overload-seconds", type=float, default=60)
+    ap.add_argument("--soak-fraction", type=float, default=0.7)
+    ap.add_argument("--soak-seconds", type=float, default=600)
+    ap.add_argument("--warmup-seconds", type=float, default=60, help="soak: RSS reference taken this long in")
+    ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument(
+        "--env", action="append", default=[], metavar="KEY=VALUE", help="server config override, e.g. AIR2__SERVER__MAX_QUEUE_WAIT_MS=10"
+    )
+    args = ap.parse_args()
+    if not BIN.exists():
+        sys.exit(f"{BIN} not found: run `cargo build --release` first")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    addr = f"127.0.0.1:{free_port()}"
+    env = dict(os.environ)
+    for kv in args.env:
+        k, _, v = kv.partition("=")
+        env[k] = v
+    server = subprocess.Popen(
+        [str(BIN), "serve", "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=open(out / "server.log", "w"),
+    )
+    results = {"server_env": args.env, "scenarios": str(args.scenarios)}
+    goals = {}
+    try:
+        t0 = time.time()
+        while subprocess.run([str(BIN), "health", "--addr", addr, "--timeout", "2"], capture_output=True).returncode != 0:
+            if server.poll() is not None or time.time() - t0 > 120:
+                sys.exit("the server did not become SERVING (see server.log)")
+            time.sleep(0.2)
+        lt = lambda *a: loadtest(addr, args.scenarios, *a)  # noqa: E731
+        lt("--concurrency", 2, "--duration", 3)  # warm-up
+
+        cap = lt("--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
+        capacity = cap["throughput_rps"]
+        results["capacity"] = cap
+        print(f"capacity: {capacity:.1f} req/s at concurrency {args.capacity_concurrency}", flush=True)
+
+        unloaded = lt("--rate", round(0.1 * capacity, 2), "--duration", args.unloaded_seconds)
+        results["unloaded"] = unloaded
+        p99_unloaded = unloaded["latency_ms"]["p99"]
+        print(f"unloaded ({0.1 * capacity:.1f} req/s): p99 {p99_unloaded:.1f} ms", flush=True)
+
+        rate = round(args.overload_factor * capacity, 1)
+        over = lt("--rate", rate, "--duration", args.overload_seconds, "--recovery-probe")
+        results["overload"] = over
+        codes = over["errors_by_code"]
+        shed = codes.get("RESOURCE_EXHAUSTED", 0)
+        other = {k: v for k, v in codes.items() if k != "RESOURCE_EXHAUSTED"}
+        p99_over = over["latency_ms"]["p99"] if over["latency_ms"] else float("inf")
+        alive = server.poll() is None
+        goals["overload: server keeps running"] = alive
+        goals["overload: sheds with RESOURCE_EXHAUSTED, no other error"] = shed > 0 and not other
+        goals["overload: accepted p99 <= 2x unloaded p99"] = p99_over <= 2 * p99_unloaded
+        goals["overload: recovers within 1 s"] = over["recovery_ms"] is not None and over["recovery_ms"] <= 1000
+        print(
+            f"overload ({rate} req/s for {args.overload_seconds:.0f} s): {over['ok']} ok ({over['throughput_rps']:.1f}/s), "
+            f"{shed} shed, other errors {other}, accepted p99 {p99_over:.1f} ms "
+            f"({p99_over / p99_unloaded:.2f}x unloaded), recovery {over['recovery_ms']} ms",
+            flush=True,
+        )
+
+        if not args.skip_soak:
+            samples = []
+            done = threading.Event()
+
+            def sample():
+                start = time.time()
+                while not done.is_set():
+                    samples.append((round(time.time() - start, 1), round(rss_mb(server.pid), 1)))
+                    done.wait(5)
+
+            sampler = threading.Thread(target=sample)
+            sampler.start()
+            soak_rate = round(args.soak_fraction * capacity, 1)
+            soak = lt("--rate", soak_rate, "--duration", args.soak_seconds)
+            done.set()
+            sampler.join()
+            samples.append((round(args.soak_seconds, 1), round(rss_mb(server.pid), 1)))
+            results["soak"] = soak
+            results["soak_rss_mb"] = samples
+            warm = next((r for t, r in samples if t >= args.warmup_seconds), samples[0][1])
+            end = samples[-1][1]
+            growth = (end - warm) / warm
+            goals["soak: no error responses"] = soak["errors"] == 0
+            goals["soak: RSS at the end within 5% of after warm-up"] = abs(growth) <= 0.05
+            print(
+                f"soak ({soak_rate} req/s for {args.soak_seconds:.0f} s): {soak['ok']} ok, {soak['errors']} errors, "
+                f"p50 {soak['latency_ms']['p50']:.1f} ms p99 {soak['latency_ms']['p99']:.1f} ms; "
+                f"RSS {warm:.1f} MiB at {args.warmup_seconds:.0f} s, {end:.1f} MiB at the end ({100 * growth:+.2f}%), "
+                f"max {max(r for _, r in samples):.1f} MiB",
+                flush=True,
+            )
+        goals["server still running at the end"] = server.poll() is None
+    finally:
+        if server.poll() is None:
+            server.send_signal(signal.SIGTERM)
+            try:
+                results["exit_code"] = server.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                server.kill()
+                results["exit_code"] = None
+    results["goals"] = goals
+    (out / "reliability.json").write_text(json.dumps(results, indent=2))
+    print()
+    for name, ok in goals.items():
+        print(f"{'PASS' if ok else 'FAIL'} {name}")
+    print(f"reports: {out / 'reliability.json'}")
+    sys.exit(0 if all(goals.values()) else 1)
+
+
+if __name__ == "__main__":
+    main()
