@@ -3,7 +3,7 @@
 
 Starts the release binary on loopback ports, then:
 
-1. capacity: closed loop at --capacity-concurrency for --capacity-seconds;
+1. capacity: closed loop at --capacity-concurrency (2) for --capacity-seconds;
    capacity C = successful requests per second;
 2. unloaded latency: open loop at 10% of C;
 3. overload: open loop at --overload-factor x C for --overload-seconds, with
@@ -64,7 +64,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", default=ROOT / "tests" / "fixtures" / "intersections.tfrecord")
     ap.add_argument("--out", default=ROOT / "out" / "reliability")
-    ap.add_argument("--capacity-concurrency", type=int, default=4)
+    ap.add_argument("--capacity-concurrency", type=int, default=2, help="closed-loop clients; 2 = the default pipeline concurrency, so none is shed")
     ap.add_argument("--capacity-seconds", type=float, default=20)
     ap.add_argument("--unloaded-seconds", type=float, default=20)
     ap.add_argument("--overload-factor", type=float, default=4.0)

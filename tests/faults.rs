@@ -80,6 +80,7 @@ async fn start(fail_on: usize, policy: BatchPolicy, max_concurrent: usize, max_q
         max_concurrent,
         max_queued,
         max_queue_wait: None,
+        queue_target: None,
         raster_workers: 4,
         motion_chunk: 8,
         max_motion_agents: 64,

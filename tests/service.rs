@@ -201,6 +201,48 @@ async fn overload_is_shed_at_once_and_the_server_recovers() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_standing_queue_is_cut_to_the_target_wait_and_the_server_recovers() {
+    let mut cfg = config();
+    cfg.server.max_concurrent_requests = 1;
+    cfg.server.max_queued_requests = 256;
+    cfg.server.queue_target_ms = 2;
+    let server = start(cfg).await;
+    let client = server.client().await;
+    let record = womd_records().remove(0);
+    // Sequential requests never queue: none is shed.
+    for _ in 0..5 {
+        client.clone().predict_interaction(womd_request(&record)).await.expect("no queue, no shedding");
+    }
+    // Waves of 24 at once keep the queue standing for well over 100 ms.
+    let (mut ok, mut shed) = (0, 0);
+    for _ in 0..4 {
+        let tasks: Vec<_> = (0..24)
+            .map(|_| {
+                let (mut c, req) = (client.clone(), womd_request(&record));
+                tokio::spawn(async move { c.predict_interaction(req).await.map(drop) })
+            })
+            .collect();
+        for t in tasks {
+            match t.await.unwrap() {
+                Ok(()) => ok += 1,
+                Err(s) => {
+                    assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                    assert!(s.message().contains("no pipeline slot within 2 ms"), "{}", s.message());
+                    shed += 1;
+                }
+            }
+        }
+    }
+    assert!(ok >= 4 && shed >= 1, "ok {ok}, shed {shed}");
+    // Once the queue has drained for an interval, requests are served again.
+    tokio::time::sleep(Duration::from_millis(250)).await;
+    for _ in 0..3 {
+        client.clone().predict_interaction(womd_request(&record)).await.expect("recovered");
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn expired_deadlines_are_deadline_exceeded() {
     // Called on the service itself: every tonic client also enforces the
     // `grpc-timeout` it sends, answering CANCELLED locally, which would hide

@@ -34,16 +34,22 @@ pub struct ServerConfig {
     pub metrics_addr: SocketAddr,
     /// Largest request message accepted (bytes); a WOMD scenario is ~1 MB.
     pub max_message_bytes: usize,
-    /// Requests processed at once (past admission, in the pipeline).
+    /// Requests processed at once (past admission, in the pipeline). With one
+    /// ONNX Runtime session, 2 keeps it busy while the next request
+    /// rasterizes; more requests only wait inside the pipeline, which the
+    /// overload measurements showed costs latency without throughput.
     pub max_concurrent_requests: usize,
     /// Requests admitted but waiting for a pipeline slot; beyond this the
     /// server answers RESOURCE_EXHAUSTED at once.
     pub max_queued_requests: usize,
     /// Longest a request waits in that queue for a pipeline slot before it
-    /// is shed with RESOURCE_EXHAUSTED (milliseconds; 0 = no limit). Under
-    /// overload this, not the queue length, bounds the latency of the
-    /// requests that are served.
+    /// is shed with RESOURCE_EXHAUSTED (milliseconds; 0 = no limit).
     pub max_queue_wait_ms: u64,
+    /// Overload detection (`service::admission`, after CoDel): once even the
+    /// shortest queue wait over 100 ms exceeded this, waits are cut to it,
+    /// which bounds the served requests' latency under overload; bursts on a
+    /// healthy server are not cut. Milliseconds; 0 = off.
+    pub queue_target_ms: u64,
     /// Threads that decode, validate and rasterize (blocking pool, never the
     /// async runtime's threads). 0 = the number of cores.
     pub raster_workers: usize,
@@ -62,9 +68,10 @@ impl Default for ServerConfig {
             addr: "0.0.0.0:50051".parse().expect("literal"),
             metrics_addr: "0.0.0.0:9090".parse().expect("literal"),
             max_message_bytes: 32 << 20,
-            max_concurrent_requests: 8,
+            max_concurrent_requests: 2,
             max_queued_requests: 64,
             max_queue_wait_ms: 0,
+            queue_target_ms: 5,
             raster_workers: 0,
             max_motion_agents: 64,
             drain_timeout_s: 20.0,

@@ -3,12 +3,14 @@
 //!   (start-up, health, reflection, TLS, graceful shutdown), [`telemetry`]
 //!   (Prometheus metrics, logs);
 //! - core: [`pipeline`] (admission control, raster workers, the stages of
-//!   DESIGN §8) and [`batcher`] (dynamic batching per model on its own task);
+//!   DESIGN §8), [`admission`] (telling a standing queue from a burst) and
+//!   [`batcher`] (dynamic batching per model on its own task);
 //! - backend: `inference::Backend` (ONNX Runtime sessions).
 //!
 //! Data flows one way: request -> pipeline -> batcher -> backend, and the
 //! outputs back along the same path.
 
+pub mod admission;
 pub mod batcher;
 pub mod codec;
 pub mod config;

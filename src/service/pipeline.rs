@@ -23,6 +23,7 @@ use crate::inference::{AirSpec, InferenceError, JointPrediction, JointSpec, Marg
 use crate::proto::air2::v1 as api;
 use crate::scene::{AgentType, Limits, Scene, SceneError};
 
+use super::admission::QueueDelay;
 use super::batcher::{BatchError, Batcher};
 use super::telemetry;
 
@@ -76,6 +77,9 @@ pub struct PipelineLimits {
     pub max_queued: usize,
     /// Longest wait for a pipeline slot; `None`: as long as it takes.
     pub max_queue_wait: Option<std::time::Duration>,
+    /// Target queue wait of the overload detection (`admission`); `None`
+    /// disables it.
+    pub queue_target: Option<std::time::Duration>,
     pub raster_workers: usize,
     /// Images per inference call a motion request is cut into.
     pub motion_chunk: usize,
@@ -98,6 +102,7 @@ pub struct Pipeline {
     /// Requests in the pipeline.
     running: Arc<Semaphore>,
     raster: Arc<Semaphore>,
+    queue_delay: QueueDelay,
 }
 
 /// Holds a request's place in the pipeline; released on drop.
@@ -200,6 +205,7 @@ impl Pipeline {
             admitted: Arc::new(Semaphore::new(limits.max_concurrent + limits.max_queued)),
             running: Arc::new(Semaphore::new(limits.max_concurrent)),
             raster: Arc::new(Semaphore::new(limits.raster_workers.max(1))),
+            queue_delay: QueueDelay::new(limits.queue_target, limits.max_queue_wait),
             air,
             joint,
             limits,
@@ -217,17 +223,18 @@ impl Pipeline {
         let started = Instant::now();
         metrics::gauge!("air2_queued_requests").increment(1.0);
         let running = self.running.clone().acquire_owned();
-        let running = match self.limits.max_queue_wait {
+        let limit = self.queue_delay.limit();
+        let running = match limit {
             None => Ok(running.await),
             Some(limit) => tokio::time::timeout(limit, running).await,
         };
         metrics::gauge!("air2_queued_requests").decrement(1.0);
         let running = running
-            .map_err(
-                |_| PipelineError::QueueTimeout(self.limits.max_queue_wait.unwrap_or_default().as_millis() as u64),
-            )?
+            .map_err(|_| PipelineError::QueueTimeout(limit.unwrap_or_default().as_millis() as u64))?
             .map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
-        telemetry::observe_stage("admission", started.elapsed());
+        let waited = started.elapsed();
+        self.queue_delay.record(waited, started + waited);
+        telemetry::observe_stage("admission", waited);
         metrics::gauge!("air2_in_flight_requests").increment(1.0);
         Ok(Slot { _admitted: admitted, _running: running })
     }

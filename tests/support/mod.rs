@@ -28,6 +28,10 @@ pub fn config() -> Config {
     c.server.metrics_addr = "127.0.0.1:0".parse().unwrap();
     c.server.drain_timeout_s = 30.0;
     c.models.warmup_runs = 1;
+    // Tests send bursts larger than the pipeline and expect them queued, not
+    // cut short by the overload detection (the shedding tests set their own).
+    c.server.max_queue_wait_ms = 0;
+    c.server.queue_target_ms = 0;
     c
 }
 

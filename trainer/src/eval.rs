@@ -256,6 +256,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut cfg = Config::default();
     cfg.server.max_concurrent_requests = args.concurrency;
     cfg.server.max_queued_requests = cases.len();
+    // An evaluation queues every scene at once and must shed none.
+    cfg.server.max_queue_wait_ms = 0;
+    cfg.server.queue_target_ms = 0;
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let mut all: Vec<(String, Predictions)> =
         vec![("const_velocity".into(), Predictions { scenarios: cases.iter().map(const_velocity).collect() })];

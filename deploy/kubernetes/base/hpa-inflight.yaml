@@ -15,7 +15,7 @@
 # and Prometheus scraping the pods with namespace and pod labels (the
 # prometheus.io/* annotations, or a PodMonitor). Check with
 #   kubectl get --raw "/apis/custom.metrics.k8s.io/v1beta1/namespaces/NS/pods/*/air2_in_flight_requests"
-# Target: server.max_concurrent_requests is 8, so an average of 4 in flight
+# Target: server.max_concurrent_requests is 2, so an average of 1 in flight
 # keeps half the pipeline free; air2_queued_requests > 0 means it is full.
 # Use it in place of hpa.yaml (two HPAs must not target one Deployment): in
 # an overlay, list this file as a resource and delete the base HPA, or
@@ -40,7 +40,7 @@ spec:
           name: air2_in_flight_requests
         target:
           type: AverageValue
-          averageValue: "4"
+          averageValue: "1"
     - type: Resource
       resource:
         name: cpu
