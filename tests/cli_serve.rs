@@ -140,7 +140,9 @@ fn sigterm_under_load_loses_no_accepted_request() {
     use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
     use std::sync::{Arc, Mutex};
 
-    let mut s = start(&[]);
+    // No overload shedding: all 8 clients' requests are accepted (2 in the
+    // pipeline, the rest queued), so the drain must answer every one.
+    let mut s = start(&[("AIR2__SERVER__QUEUE_TARGET_MS", "0")]);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let url = format!("http://{}", s.addr);
     let channel = rt.block_on(tonic::transport::Channel::from_shared(url).unwrap().connect()).unwrap();
