@@ -8,6 +8,16 @@
 //! type) are masked in the graph. Training runs both agents of a pair; the
 //! second grid is transposed and averaged with the first, as the server
 //! will do, and the AIR² loss is applied to the averaged grid.
+//!
+//! The heads predict a residual on the marginal product: each agent's grid
+//! is `2 * own marginal logit (row) + head`, so after the server's averaging
+//! the grid is `logit_a[i] + logit_b[j] + mean of the two heads`, the
+//! product of the marginals times a learned interaction term. The heads
+//! start at zero, so an untrained AIR² is exactly the marginal product of
+//! its AIR backbone. Without this, a 1024-way joint classification learned
+//! from scratch on ~10^4 pairs stayed near chance (cross-entropy 5.5 against
+//! ln 1024 = 6.9) and ranked worse than the marginal product it should
+//! refine (models/README.md, 2026-12-12 interim models).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -15,7 +25,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use burn::module::Module;
-use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
+use burn::nn::{Dropout, DropoutConfig, Initializer, Linear, LinearConfig};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::activation::{log_softmax, relu};
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -59,7 +69,9 @@ impl Air2Net {
             air,
             dropout: DropoutConfig::new(0.2).init(),
             hidden: LinearConfig::new(SHARED + pooled, JOINT_HIDDEN).init(device),
-            heads: (0..PAIR_KINDS).map(|_| LinearConfig::new(JOINT_HIDDEN, K * K).init(device)).collect(),
+            heads: (0..PAIR_KINDS)
+                .map(|_| LinearConfig::new(JOINT_HIDDEN, K * K).with_initializer(Initializer::Zeros).init(device))
+                .collect(),
         }
     }
 
@@ -83,7 +95,8 @@ impl Air2Net {
         let mask = Tensor::<2>::from_data(TensorData::new(c.mask.clone(), [3, K]), &device);
         let rows: Tensor<3> = agent_type.matmul(mask.clone()).reshape([n, K, 1]);
         let cols: Tensor<3> = partner_type.matmul(mask).reshape([n, 1, K]);
-        Air2Output { air, joint: joint + rows + cols }
+        let own: Tensor<3> = (air.logits.clone() * 2.0).reshape([n, K, 1]);
+        Air2Output { air, joint: joint + own + rows + cols }
     }
 
     pub fn to_onnx(&self, c: &Constants, height: usize, width: usize, metadata: &[(&str, String)]) -> Vec<u8> {
@@ -109,6 +122,11 @@ impl Air2Net {
         let cols = g.reshape(&cols, &[-1, 1, K as i64]);
         let joint = g.add(&joint, &rows);
         let joint = g.add(&joint, &cols);
+        // The residual on the marginal product (see the module comment).
+        let two = g.constant("two", &[1], &[2.0]);
+        let own = g.mul(&out.logits, &two);
+        let own = g.reshape(&own, &[-1, K as i64, 1]);
+        let joint = g.add(&joint, &own);
         g.output(io::LOGITS, &out.logits, &[batch.clone(), Dim::Fixed(K as i64)]);
         g.output(
             io::TRAJECTORIES,
@@ -560,7 +578,8 @@ mod tests {
             );
             let loss = o.joint.slice([0..2, 0..8, 0..8]).exp().mean() + o.air.trajectories.square().mean();
             let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(1e-3, model, grads);
+            // Large enough steps that the zero-initialised heads matter.
+            model = optim.step(1e-2, model, grads);
         }
         let model = model.valid();
         let onnx = model.to_onnx(&consts, h, w, &[]);
@@ -581,6 +600,7 @@ mod tests {
             tensor(pk.clone(), [2, 4], &d),
             &consts,
         );
+        let burn_logits = crate::model::tensor_vec(o.air.logits);
         let burn_joint = crate::model::tensor_vec(o.joint);
         let outputs = session
             .run(ort::inputs![
@@ -594,13 +614,15 @@ mod tests {
         let (shape, ort_joint) = outputs[io::JOINT_LOGITS].try_extract_tensor::<f32>().unwrap();
         assert_eq!(&shape[..], &[2, K as i64, K as i64]);
         // Row 0: pedestrian (8 real rows) with a vehicle partner (32 columns).
-        let mut worst = 0f32;
+        let (mut worst, mut head_size) = (0f32, 0f32);
         for (row, (nr, nc)) in [(0usize, (8usize, 32usize)), (1, (32, 8))] {
             for i in 0..K {
                 for j in 0..K {
                     let k = row * K * K + i * K + j;
                     if i < nr && j < nc {
                         worst = worst.max((burn_joint[k] - ort_joint[k]).abs());
+                        // What the heads add to the marginal-product residual.
+                        head_size = head_size.max((burn_joint[k] - 2.0 * burn_logits[row * K + i]).abs());
                     } else {
                         assert!(burn_joint[k] < -1e8 && ort_joint[k] < -1e8, "padded cell ({row},{i},{j}) masked");
                     }
@@ -608,5 +630,6 @@ mod tests {
             }
         }
         assert!(worst < 1e-4, "joint logits differ by {worst}");
+        assert!(head_size > 1e-2, "the heads are exercised ({head_size})");
     }
 }
