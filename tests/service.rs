@@ -201,7 +201,7 @@ async fn overload_is_shed_at_once_and_the_server_recovers() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_standing_queue_is_cut_to_the_target_wait_and_the_server_recovers() {
+async fn a_standing_queue_sheds_after_the_target_wait_and_the_server_recovers() {
     let mut cfg = config();
     cfg.server.max_concurrent_requests = 1;
     cfg.server.max_queued_requests = 256;
@@ -213,7 +213,7 @@ async fn a_standing_queue_is_cut_to_the_target_wait_and_the_server_recovers() {
     for _ in 0..5 {
         client.clone().predict_interaction(womd_request(&record)).await.expect("no queue, no shedding");
     }
-    // Waves of 24 at once keep the queue standing for well over 100 ms.
+    // Waves of 24 at once: far more waiting than the one slot takes.
     let (mut ok, mut shed) = (0, 0);
     for _ in 0..4 {
         let tasks: Vec<_> = (0..24)
@@ -227,15 +227,14 @@ async fn a_standing_queue_is_cut_to_the_target_wait_and_the_server_recovers() {
                 Ok(()) => ok += 1,
                 Err(s) => {
                     assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
-                    assert!(s.message().contains("no pipeline slot within 2 ms"), "{}", s.message());
+                    assert!(s.message().contains("in a standing queue"), "{}", s.message());
                     shed += 1;
                 }
             }
         }
     }
     assert!(ok >= 4 && shed >= 1, "ok {ok}, shed {shed}");
-    // Once the queue has drained for an interval, requests are served again.
-    tokio::time::sleep(Duration::from_millis(250)).await;
+    // Once the queue has drained, requests are served again.
     for _ in 0..3 {
         client.clone().predict_interaction(womd_request(&record)).await.expect("recovered");
     }

@@ -1,112 +1,114 @@
-//! Overload detection for the admission queue, after CoDel (Nichols and
-//! Jacobson, "Controlling Queue Delay", 2012) as servers use it (folly's
-//! `Codel`): the queue is *standing* when even the shortest wait of the
-//! requests that got a pipeline slot in the last interval was above the
-//! target. Only then are waits cut short, at the target; a healthy server
-//! whose queue fills in a burst and drains lets those requests wait (up to
-//! the hard `server.max_queue_wait_ms`, if set).
+//! How long a request may wait for a pipeline slot, so that the requests
+//! served under overload stay fast while a healthy server rides out bursts.
 //!
-//! A fixed wait limit cannot do both: 10 ms kept the served requests' p99
-//! near 2x the unloaded p99 at 4x overload, but also shed 0.4% of requests
-//! at 70% load, from ordinary bursts (README "What we guarantee").
+//! A waiter that has waited `server.queue_target_ms` gives up (and is shed
+//! with RESOURCE_EXHAUSTED) only if more requests are waiting than the
+//! pipeline can take at once: the queue then *stands*, and waiting longer
+//! would only make every request behind it late too. Otherwise it keeps
+//! waiting, up to the hard `server.max_queue_wait_ms` if one is set.
+//!
+//! Why not simpler rules (measured, README "What we guarantee"): a fixed
+//! 10 ms wait limit kept the served p99 near 2x the unloaded p99 at 4x
+//! overload but shed 0.4% of requests at 70% load, from ordinary latency
+//! spikes; CoDel's "shortest wait over 100 ms above target" decided at the
+//! start of a wait let the queue refill whenever it flipped off, and the
+//! served p99 at 4x overload was 26x the unloaded one.
 
-use std::sync::Mutex;
+use std::future::Future;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-/// CoDel's interval: how long the queue must stand before it counts.
-pub const INTERVAL: Duration = Duration::from_millis(100);
-
-pub struct QueueDelay {
-    target: Duration,
+pub struct QueueWait {
+    target: Option<Duration>,
     hard: Option<Duration>,
-    state: Mutex<State>,
+    /// A queue longer than this stands (the pipeline's concurrency).
+    standing_above: usize,
+    waiting: AtomicUsize,
 }
 
-struct State {
-    interval_end: Instant,
-    min_wait: Duration,
-    standing: bool,
+/// Counts one waiter for as long as it lives.
+struct Waiter<'a>(&'a AtomicUsize);
+
+impl Drop for Waiter<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
-impl QueueDelay {
-    /// `target`: `None` disables the detection (only `hard` applies).
-    pub fn new(target: Option<Duration>, hard: Option<Duration>) -> Self {
-        let state = State { interval_end: Instant::now() + INTERVAL, min_wait: Duration::MAX, standing: false };
-        Self { target: target.unwrap_or(Duration::MAX), hard, state: Mutex::new(state) }
+impl QueueWait {
+    /// `target`: `None` turns the overload rule off (only `hard` applies).
+    pub fn new(target: Option<Duration>, hard: Option<Duration>, standing_above: usize) -> Self {
+        Self { target, hard, standing_above, waiting: AtomicUsize::new(0) }
     }
 
-    /// How long a request that starts waiting now may wait.
-    pub fn limit(&self) -> Option<Duration> {
-        let standing = self.state.lock().expect("no panic under the lock").standing;
-        match (standing, self.hard) {
-            (true, Some(h)) => Some(h.min(self.target)),
-            (true, None) => Some(self.target),
-            (false, h) => h,
+    /// Awaits `slot`, or gives up with how long it waited.
+    pub async fn wait<T>(&self, slot: impl Future<Output = T>) -> Result<T, Duration> {
+        self.waiting.fetch_add(1, Ordering::SeqCst);
+        let _waiter = Waiter(&self.waiting);
+        let started = Instant::now();
+        tokio::pin!(slot);
+        let mut checks = 1u32;
+        loop {
+            let next_check = self.target.map(|t| started + t * checks);
+            let give_up = self.hard.map(|h| started + h);
+            let wake = match (next_check, give_up) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+            let Some(wake) = wake else { return Ok(slot.await) };
+            tokio::select! {
+                got = &mut slot => return Ok(got),
+                _ = tokio::time::sleep_until(wake.into()) => {}
+            }
+            let now = Instant::now();
+            if give_up.is_some_and(|g| now >= g) || self.waiting.load(Ordering::SeqCst) > self.standing_above {
+                return Err(now - started);
+            }
+            checks += 1;
         }
-    }
-
-    /// Records the wait of a request that got its slot at `now`.
-    pub fn record(&self, wait: Duration, now: Instant) {
-        let mut s = self.state.lock().expect("no panic under the lock");
-        if now >= s.interval_end {
-            s.standing = s.min_wait > self.target;
-            s.min_wait = wait;
-            s.interval_end = now + INTERVAL;
-        } else {
-            s.min_wait = s.min_wait.min(wait);
-        }
-    }
-
-    pub fn is_standing(&self) -> bool {
-        self.state.lock().expect("no panic under the lock").standing
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::Arc;
 
     const MS: Duration = Duration::from_millis(1);
 
-    #[test]
-    fn a_burst_that_drains_is_not_a_standing_queue() {
-        let q = QueueDelay::new(Some(5 * MS), None);
-        let t0 = Instant::now();
-        // Within one interval: long waits, but one request went straight in.
-        for (i, w) in [40, 30, 0, 20].into_iter().enumerate() {
-            q.record(w * MS, t0 + (i as u32) * 10 * MS);
-        }
-        q.record(MS, t0 + INTERVAL + MS);
-        assert!(!q.is_standing());
-        assert_eq!(q.limit(), None, "no limit unless one is configured");
+    #[tokio::test]
+    async fn a_lone_waiter_rides_out_a_burst() {
+        let q = QueueWait::new(Some(5 * MS), None, 2);
+        let slot = tokio::time::sleep(40 * MS);
+        assert!(q.wait(slot).await.is_ok(), "one waiter is no standing queue");
     }
 
-    #[test]
-    fn a_queue_that_stands_for_an_interval_cuts_waits_to_the_target_until_it_drains() {
-        let q = QueueDelay::new(Some(5 * MS), Some(500 * MS));
-        assert_eq!(q.limit(), Some(500 * MS));
-        let t0 = Instant::now();
-        for i in 0..10u32 {
-            q.record((8 + i) * MS, t0 + i * 10 * MS);
-        }
-        q.record(9 * MS, t0 + INTERVAL + MS);
-        assert!(q.is_standing());
-        assert_eq!(q.limit(), Some(5 * MS));
-        // The next interval sees a request served at once: healthy again.
-        q.record(0 * MS, t0 + INTERVAL + 50 * MS);
-        q.record(3 * MS, t0 + 2 * INTERVAL + 2 * MS);
-        assert!(!q.is_standing());
-        assert_eq!(q.limit(), Some(500 * MS));
+    #[tokio::test]
+    async fn the_hard_limit_applies_to_everyone() {
+        let q = QueueWait::new(None, Some(10 * MS), 2);
+        let waited = q.wait(std::future::pending::<()>()).await.unwrap_err();
+        assert!(waited >= 10 * MS && waited < 200 * MS, "{waited:?}");
     }
 
-    #[test]
-    fn without_a_target_only_the_hard_limit_applies() {
-        let q = QueueDelay::new(None, Some(20 * MS));
-        let t0 = Instant::now();
-        for i in 0..30u32 {
-            q.record(1000 * MS, t0 + i * 10 * MS);
+    #[tokio::test]
+    async fn a_standing_queue_sheds_waiters_at_the_target() {
+        // Three waiters for a pipeline of two, whose slots free in 100 ms:
+        // one is shed at the target, the two that fit keep waiting.
+        let q = Arc::new(QueueWait::new(Some(5 * MS), None, 2));
+        let tasks: Vec<_> = (0..3)
+            .map(|_| {
+                let q = q.clone();
+                tokio::spawn(async move { q.wait(tokio::time::sleep(100 * MS)).await })
+            })
+            .collect();
+        let mut shed = Vec::new();
+        for t in tasks {
+            if let Err(waited) = t.await.unwrap() {
+                shed.push(waited);
+            }
         }
-        assert!(!q.is_standing());
-        assert_eq!(q.limit(), Some(20 * MS));
+        assert_eq!(shed.len(), 1, "{shed:?}");
+        assert!(shed[0] >= 5 * MS && shed[0] < 90 * MS, "{shed:?}");
+        assert_eq!(q.waiting.load(Ordering::SeqCst), 0, "waiters are uncounted when they leave");
     }
 }

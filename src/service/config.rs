@@ -45,10 +45,11 @@ pub struct ServerConfig {
     /// Longest a request waits in that queue for a pipeline slot before it
     /// is shed with RESOURCE_EXHAUSTED (milliseconds; 0 = no limit).
     pub max_queue_wait_ms: u64,
-    /// Overload detection (`service::admission`, after CoDel): once even the
-    /// shortest queue wait over 100 ms exceeded this, waits are cut to it,
-    /// which bounds the served requests' latency under overload; bursts on a
-    /// healthy server are not cut. Milliseconds; 0 = off.
+    /// Overload rule (`service::admission`): a request that has waited this
+    /// long for a slot is shed while more requests wait than the pipeline
+    /// takes at once (a standing queue), which bounds the served requests'
+    /// latency under overload; a lone waiter in a burst keeps waiting.
+    /// Milliseconds; 0 = off.
     pub queue_target_ms: u64,
     /// Threads that decode, validate and rasterize (blocking pool, never the
     /// async runtime's threads). 0 = the number of cores.

@@ -3,7 +3,7 @@
 //!   (start-up, health, reflection, TLS, graceful shutdown), [`telemetry`]
 //!   (Prometheus metrics, logs);
 //! - core: [`pipeline`] (admission control, raster workers, the stages of
-//!   DESIGN §8), [`admission`] (telling a standing queue from a burst) and
+//!   DESIGN §8), [`admission`] (how long a request may wait for a slot) and
 //!   [`batcher`] (dynamic batching per model on its own task);
 //! - backend: `inference::Backend` (ONNX Runtime sessions).
 //!

@@ -23,7 +23,7 @@ use crate::inference::{AirSpec, InferenceError, JointPrediction, JointSpec, Marg
 use crate::proto::air2::v1 as api;
 use crate::scene::{AgentType, Limits, Scene, SceneError};
 
-use super::admission::QueueDelay;
+use super::admission::QueueWait;
 use super::batcher::{BatchError, Batcher};
 use super::telemetry;
 
@@ -40,7 +40,7 @@ pub enum PipelineError {
     InvalidField { field: &'static str, reason: String },
     #[error("overloaded: {0} requests queued; retry with backoff")]
     Overloaded(usize),
-    #[error("overloaded: no pipeline slot within {0} ms; retry with backoff")]
+    #[error("overloaded: no pipeline slot after {0} ms in a standing queue; retry with backoff")]
     QueueTimeout(u64),
     #[error("deadline exceeded")]
     DeadlineExceeded,
@@ -77,8 +77,8 @@ pub struct PipelineLimits {
     pub max_queued: usize,
     /// Longest wait for a pipeline slot; `None`: as long as it takes.
     pub max_queue_wait: Option<std::time::Duration>,
-    /// Target queue wait of the overload detection (`admission`); `None`
-    /// disables it.
+    /// Wait after which a request in a standing queue is shed
+    /// (`admission`); `None` disables the rule.
     pub queue_target: Option<std::time::Duration>,
     pub raster_workers: usize,
     /// Images per inference call a motion request is cut into.
@@ -102,7 +102,7 @@ pub struct Pipeline {
     /// Requests in the pipeline.
     running: Arc<Semaphore>,
     raster: Arc<Semaphore>,
-    queue_delay: QueueDelay,
+    queue_wait: QueueWait,
 }
 
 /// Holds a request's place in the pipeline; released on drop.
@@ -205,7 +205,7 @@ impl Pipeline {
             admitted: Arc::new(Semaphore::new(limits.max_concurrent + limits.max_queued)),
             running: Arc::new(Semaphore::new(limits.max_concurrent)),
             raster: Arc::new(Semaphore::new(limits.raster_workers.max(1))),
-            queue_delay: QueueDelay::new(limits.queue_target, limits.max_queue_wait),
+            queue_wait: QueueWait::new(limits.queue_target, limits.max_queue_wait, limits.max_concurrent),
             air,
             joint,
             limits,
@@ -222,19 +222,12 @@ impl Pipeline {
             self.admitted.clone().try_acquire_owned().map_err(|_| PipelineError::Overloaded(self.limits.max_queued))?;
         let started = Instant::now();
         metrics::gauge!("air2_queued_requests").increment(1.0);
-        let running = self.running.clone().acquire_owned();
-        let limit = self.queue_delay.limit();
-        let running = match limit {
-            None => Ok(running.await),
-            Some(limit) => tokio::time::timeout(limit, running).await,
-        };
+        let running = self.queue_wait.wait(self.running.clone().acquire_owned()).await;
         metrics::gauge!("air2_queued_requests").decrement(1.0);
         let running = running
-            .map_err(|_| PipelineError::QueueTimeout(limit.unwrap_or_default().as_millis() as u64))?
+            .map_err(|waited| PipelineError::QueueTimeout(waited.as_millis() as u64))?
             .map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
-        let waited = started.elapsed();
-        self.queue_delay.record(waited, started + waited);
-        telemetry::observe_stage("admission", waited);
+        telemetry::observe_stage("admission", started.elapsed());
         metrics::gauge!("air2_in_flight_requests").increment(1.0);
         Ok(Slot { _admitted: admitted, _running: running })
     }
