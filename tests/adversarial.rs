@@ -9,7 +9,6 @@
 
 mod support;
 
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -18,69 +17,29 @@ use air2::proto::air2::v1 as api;
 use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
 use bytes::{Buf, BufMut};
 use prost::Message;
-use support::{snapshot, snapshot_request, womd_records, womd_request};
+use support::{ServerProcess, snapshot, snapshot_request, start_process, womd_records, womd_request};
 use tonic::Code;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::transport::Channel;
 
-const BIN: &str = env!("CARGO_BIN_EXE_air2");
 /// Every adversarial request is answered within this (2-core CI machine,
 /// debug-free release models; the slowest case rasterizes 10^6 map points).
 const BOUND: Duration = Duration::from_secs(15);
 /// The server's peak resident memory after all cases.
 const MAX_PEAK_RSS_MB: u64 = 1024;
 
-struct Server {
-    child: Child,
-    addr: String,
+/// (VmRSS, VmHWM) in MiB.
+fn memory_mb(server: &ServerProcess) -> (u64, u64) {
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
+    let field = |name: &str| {
+        let line = status.lines().find(|l| l.starts_with(name)).unwrap();
+        line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
+    };
+    (field("VmRSS:"), field("VmHWM:"))
 }
 
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Server {
-    fn start() -> Server {
-        let port = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let addr = format!("127.0.0.1:{}", port());
-        let metrics = format!("127.0.0.1:{}", port());
-        let child = Command::new(BIN)
-            .args(["serve", "--addr", &addr, "--metrics-addr", &metrics])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
-        let s = Server { child, addr };
-        let t = Instant::now();
-        while !Command::new(BIN)
-            .args(["health", "--addr", &s.addr, "--timeout", "2"])
-            .output()
-            .unwrap()
-            .status
-            .success()
-        {
-            assert!(t.elapsed() < Duration::from_secs(120), "server did not become SERVING");
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        s
-    }
-
-    /// (VmRSS, VmHWM) in MiB.
-    fn memory_mb(&self) -> (u64, u64) {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).unwrap();
-        let field = |name: &str| {
-            let line = status.lines().find(|l| l.starts_with(name)).unwrap();
-            line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
-        };
-        (field("VmRSS:"), field("VmHWM:"))
-    }
-
-    fn is_running(&mut self) -> bool {
-        self.child.try_wait().unwrap().is_none()
-    }
+fn is_running(server: &mut ServerProcess) -> bool {
+    server.child.try_wait().unwrap().is_none()
 }
 
 /// Sends and receives raw message bytes.
@@ -331,7 +290,7 @@ fn cases() -> Vec<(String, Vec<u8>, Want)> {
 
 #[test]
 fn adversarial_requests_get_clear_codes_in_bounded_time_and_memory() {
-    let mut server = Server::start();
+    let mut server = start_process(&[]);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let url = format!("http://{}", server.addr);
     let channel = rt.block_on(Channel::from_shared(url.clone()).unwrap().connect()).unwrap();
@@ -352,7 +311,7 @@ fn adversarial_requests_get_clear_codes_in_bounded_time_and_memory() {
         })
     };
 
-    let (base_rss, _) = server.memory_mb();
+    let (base_rss, _) = memory_mb(&server);
     let mut report = Vec::new();
     for (name, bytes, want) in cases() {
         let t = Instant::now();
@@ -371,12 +330,12 @@ fn adversarial_requests_get_clear_codes_in_bounded_time_and_memory() {
             (_, got) => panic!("{name}: unexpected {:?}", got.as_ref().map(|b| b.len())),
         }
         assert!(took < BOUND, "{name} took {took:?}");
-        assert!(server.is_running(), "the server died on {name}");
+        assert!(is_running(&mut server), "the server died on {name}");
         report.push(format!("{name}: {took:.1?}"));
     }
     stop.store(true, Ordering::Relaxed);
     rt.block_on(background).unwrap();
-    let (rss, peak) = server.memory_mb();
+    let (rss, peak) = memory_mb(&server);
     eprintln!("{}\nRSS {base_rss} MiB before, {rss} MiB after, peak {peak} MiB", report.join("\n"));
     assert!(served.load(Ordering::Relaxed) > 0);
     assert!(peak < MAX_PEAK_RSS_MB, "peak RSS {peak} MiB");

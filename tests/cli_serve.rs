@@ -5,46 +5,10 @@
 
 mod support;
 
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_air2");
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-struct Server {
-    child: Child,
-    addr: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-    }
-}
-
-fn health(addr: &str) -> bool {
-    Command::new(BIN).args(["health", "--addr", addr, "--timeout", "2"]).output().unwrap().status.success()
-}
-
-fn start(extra_env: &[(&str, &str)]) -> Server {
-    let addr = format!("127.0.0.1:{}", free_port());
-    let metrics = format!("127.0.0.1:{}", free_port());
-    let mut cmd = Command::new(BIN);
-    cmd.args(["serve", "--addr", &addr, "--metrics-addr", &metrics]).stdout(Stdio::null()).stderr(Stdio::piped());
-    for (k, v) in extra_env {
-        cmd.env(k, v);
-    }
-    let server = Server { child: cmd.spawn().unwrap(), addr };
-    let t = Instant::now();
-    while !health(&server.addr) {
-        assert!(t.elapsed() < Duration::from_secs(120), "server did not become SERVING");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    server
-}
+use support::{BIN, health, start_process as start};
 
 #[test]
 fn sigterm_drains_and_exits_zero_and_health_tracks_it() {

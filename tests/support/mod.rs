@@ -143,3 +143,52 @@ pub fn snapshot_request(scene: api::Scene, ids: Vec<i64>) -> api::PredictInterac
         options: None,
     }
 }
+
+/// `air2 serve` as a child process on free loopback ports (killed on drop),
+/// for tests that need a real process: signals, exit codes, its memory.
+pub const BIN: &str = env!("CARGO_BIN_EXE_air2");
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// `air2 health` against `addr`: true only if SERVING.
+pub fn health(addr: &str) -> bool {
+    std::process::Command::new(BIN)
+        .args(["health", "--addr", addr, "--timeout", "2"])
+        .output()
+        .unwrap()
+        .status
+        .success()
+}
+
+pub struct ServerProcess {
+    pub child: std::process::Child,
+    pub addr: String,
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `air2 serve` with `extra_env` and waits until it is SERVING.
+pub fn start_process(extra_env: &[(&str, &str)]) -> ServerProcess {
+    use std::process::{Command, Stdio};
+    let addr = format!("127.0.0.1:{}", free_port());
+    let metrics = format!("127.0.0.1:{}", free_port());
+    let mut cmd = Command::new(BIN);
+    cmd.args(["serve", "--addr", &addr, "--metrics-addr", &metrics]).stdout(Stdio::null()).stderr(Stdio::null());
+    for (k, v) in extra_env {
+        cmd.env(k, v);
+    }
+    let server = ServerProcess { child: cmd.spawn().unwrap(), addr };
+    let t = Instant::now();
+    while !health(&server.addr) {
+        assert!(t.elapsed() < Duration::from_secs(120), "server did not become SERVING");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    server
+}
