@@ -10,9 +10,12 @@ Starts the release binary on loopback ports, then:
    the load tester's recovery probe: the server must keep running, shed with
    RESOURCE_EXHAUSTED only, keep the p99 of the requests it accepts within
    2x the unloaded p99, and answer again within 1 s of the load ending;
-4. soak: open loop at --soak-fraction x C for --soak-seconds, the server's
-   resident memory read from /proc every 5 s: no error responses, and the
-   RSS at the end within 5% of the RSS after --warmup-seconds.
+4. soak: capacity is measured again (the same closed loop) and the soak runs
+   open loop at --soak-fraction x the lower of the two measurements for
+   --soak-seconds, the server's resident memory read from /proc every 5 s:
+   no error responses, and the RSS at the end within 5% of the RSS after
+   --warmup-seconds. (On these shared VMs one 20 s window measured anything
+   from 128 to 163 req/s; 70% of a lucky window is 90% of an ordinary one.)
 
 Writes every load-test report and the RSS series to --out (JSON) and prints a
 summary table; exits non-zero when a goal is missed. Needs
@@ -134,6 +137,11 @@ def main():
         )
 
         if not args.skip_soak:
+            cap2 = lt("--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
+            results["capacity_before_soak"] = cap2
+            soak_capacity = min(capacity, cap2["throughput_rps"])
+            print(f"capacity before the soak: {cap2['throughput_rps']:.1f} req/s; the soak uses {soak_capacity:.1f}", flush=True)
+            soak_rate = round(args.soak_fraction * soak_capacity, 1)
             samples = []
             done = threading.Event()
 
@@ -145,7 +153,6 @@ def main():
 
             sampler = threading.Thread(target=sample)
             sampler.start()
-            soak_rate = round(args.soak_fraction * capacity, 1)
             soak = lt("--rate", soak_rate, "--duration", args.soak_seconds)
             done.set()
             sampler.join()

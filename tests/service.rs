@@ -206,6 +206,7 @@ async fn a_standing_queue_sheds_after_the_target_wait_and_the_server_recovers() 
     cfg.server.max_concurrent_requests = 1;
     cfg.server.max_queued_requests = 256;
     cfg.server.queue_target_ms = 2;
+    cfg.server.queue_standing_ms = 10;
     let server = start(cfg).await;
     let client = server.client().await;
     let record = womd_records().remove(0);

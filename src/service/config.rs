@@ -45,12 +45,16 @@ pub struct ServerConfig {
     /// Longest a request waits in that queue for a pipeline slot before it
     /// is shed with RESOURCE_EXHAUSTED (milliseconds; 0 = no limit).
     pub max_queue_wait_ms: u64,
-    /// Overload rule (`service::admission`): a request that has waited this
-    /// long for a slot is shed while more requests wait than the pipeline
-    /// takes at once (a standing queue), which bounds the served requests'
-    /// latency under overload; a lone waiter in a burst keeps waiting.
-    /// Milliseconds; 0 = off.
+    /// Overload rule (`service::admission`): once the queue has stood (more
+    /// requests waiting than the pipeline takes at once) for
+    /// `queue_standing_ms`, a request that has waited this long for a slot
+    /// is shed while it still stands, which bounds the served requests'
+    /// latency under overload. Milliseconds; 0 = off.
     pub queue_target_ms: u64,
+    /// How long the queue must stand before that rule sheds anyone, and
+    /// stay short before it stops: longer than the stalls a healthy server
+    /// rides out (milliseconds; 0 = shed as soon as it stands).
+    pub queue_standing_ms: u64,
     /// Threads that decode, validate and rasterize (blocking pool, never the
     /// async runtime's threads). 0 = the number of cores.
     pub raster_workers: usize,
@@ -73,6 +77,7 @@ impl Default for ServerConfig {
             max_queued_requests: 64,
             max_queue_wait_ms: 0,
             queue_target_ms: 5,
+            queue_standing_ms: 100,
             raster_workers: 0,
             max_motion_agents: 64,
             drain_timeout_s: 20.0,

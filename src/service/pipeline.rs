@@ -80,6 +80,9 @@ pub struct PipelineLimits {
     /// Wait after which a request in a standing queue is shed
     /// (`admission`); `None` disables the rule.
     pub queue_target: Option<std::time::Duration>,
+    /// How long the queue stands (or stays short) before shedding starts
+    /// (or stops).
+    pub queue_standing: std::time::Duration,
     pub raster_workers: usize,
     /// Images per inference call a motion request is cut into.
     pub motion_chunk: usize,
@@ -205,7 +208,12 @@ impl Pipeline {
             admitted: Arc::new(Semaphore::new(limits.max_concurrent + limits.max_queued)),
             running: Arc::new(Semaphore::new(limits.max_concurrent)),
             raster: Arc::new(Semaphore::new(limits.raster_workers.max(1))),
-            queue_wait: QueueWait::new(limits.queue_target, limits.max_queue_wait, limits.max_concurrent),
+            queue_wait: QueueWait::new(
+                limits.queue_target,
+                limits.max_queue_wait,
+                limits.max_concurrent,
+                limits.queue_standing,
+            ),
             air,
             joint,
             limits,
