@@ -85,9 +85,55 @@ pub struct ModelMetadata {
     pub num_anchors: usize,
     pub future_steps: usize,
     pub control_points: usize,
+    /// AIR² only: how the joint grid becomes ranked modes, fitted on
+    /// validation scenes after training (`air2-train calibrate`). Absent in
+    /// older models: the plain softmax.
+    #[serde(default, skip_serializing_if = "Decoding::is_plain")]
+    pub decoding: Decoding,
     /// Free-form provenance (data, seeds, commands, wall time).
     #[serde(default)]
     pub training: serde_json::Value,
+}
+
+/// Post-processing of an AIR² model's joint grid. It travels with the model
+/// because it is fitted to that model's confidences (DESIGN §7: a per-scene
+/// softmax is not calibrated across scenes, and mAP ranks modes across
+/// scenes).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Decoding {
+    /// The averaged joint logits are divided by this before the softmax:
+    /// above 1 flattens each scene's distribution, below 1 sharpens it,
+    /// which moves confident and unsure scenes apart or together in mAP's
+    /// cross-scene ranking. In (0, 100].
+    pub temperature: f32,
+    /// A joint mode whose two predicted boxes overlap (at the metric's 2 Hz
+    /// steps, `motion_metrics::paths_overlap`) has its confidence multiplied
+    /// by this, so colliding futures rank below ones that pass each other.
+    /// In [0, 1]; 1 = off.
+    pub collision_penalty: f32,
+}
+
+impl Default for Decoding {
+    fn default() -> Self {
+        Self { temperature: 1.0, collision_penalty: 1.0 }
+    }
+}
+
+impl Decoding {
+    pub fn is_plain(&self) -> bool {
+        *self == Self::default()
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.temperature > 0.0 && self.temperature <= 100.0) {
+            return Err(format!("decoding.temperature {} is not in (0, 100]", self.temperature));
+        }
+        if !(0.0..=1.0).contains(&self.collision_penalty) {
+            return Err(format!("decoding.collision_penalty {} is not in [0, 1]", self.collision_penalty));
+        }
+        Ok(())
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -121,6 +167,7 @@ impl ModelMetadata {
             num_anchors: K,
             future_steps: FUTURE_STEPS,
             control_points: NUM_CONTROL_POINTS,
+            decoding: Decoding::default(),
             training: serde_json::Value::Null,
         }
     }
@@ -138,6 +185,21 @@ impl ModelMetadata {
 
     /// Reads and checks the contract of an ONNX model file without opening
     /// an ONNX Runtime session (for tools and fuzz targets that never run it).
+    /// `bytes` (an ONNX model) with this metadata in place of its own:
+    /// the weights and graph are untouched (a calibrated copy of a model).
+    pub fn write_into_onnx(&self, bytes: &[u8]) -> Result<Vec<u8>, ContractError> {
+        use prost::Message;
+        self.check()?;
+        let mut model =
+            crate::proto::onnx::ModelProto::decode(bytes).map_err(|e| ContractError::NotOnnx(e.to_string()))?;
+        model.metadata_props.retain(|p| p.key.as_deref() != Some(METADATA_KEY));
+        model.metadata_props.push(crate::proto::onnx::StringStringEntryProto {
+            key: Some(METADATA_KEY.into()),
+            value: Some(self.to_json()),
+        });
+        Ok(model.encode_to_vec())
+    }
+
     pub fn from_onnx(bytes: &[u8]) -> Result<Self, ContractError> {
         use prost::Message;
         let model = crate::proto::onnx::ModelProto::decode(bytes).map_err(|e| ContractError::NotOnnx(e.to_string()))?;
@@ -172,6 +234,10 @@ impl ModelMetadata {
             if a.count() == 0 {
                 return mismatch(format!("no anchors for {}", t.name()));
             }
+        }
+        self.decoding.validate().map_err(ContractError::Mismatch)?;
+        if self.kind == ModelKind::Air && !self.decoding.is_plain() {
+            return mismatch("an AIR model has no joint decoding".into());
         }
         match (self.kind, self.raster_mode) {
             (ModelKind::Air2, None) => mismatch("an AIR² model must say its raster_mode".into()),
@@ -224,6 +290,49 @@ mod tests {
         let mut extra: serde_json::Value = serde_json::from_str(&ok.to_json()).unwrap();
         extra["surprise"] = 1.into();
         assert!(ModelMetadata::from_json(Some(&extra.to_string())).is_err(), "unknown keys are refused");
+    }
+
+    #[test]
+    fn joint_decoding_is_optional_checked_and_only_for_air2() {
+        let mut joint = ModelMetadata::new(ModelKind::Air2, "t", "1", RasterConfig::default(), anchors());
+        joint.raster_mode = Some(RasterMode::Green);
+        assert!(!joint.to_json().contains("decoding"), "a plain softmax is written as before");
+        // `check` directly: JSON cannot carry NaN or infinity at all.
+        let refused = |m: &ModelMetadata| m.check().unwrap_err().to_string();
+        for (t, c, field) in [
+            (0.0, 1.0, "temperature"),
+            (f32::NAN, 1.0, "temperature"),
+            (f32::INFINITY, 1.0, "temperature"),
+            (1.0, 1.5, "collision_penalty"),
+            (1.0, -0.1, "collision_penalty"),
+        ] {
+            joint.decoding = Decoding { temperature: t, collision_penalty: c };
+            assert!(refused(&joint).contains(field), "{t} {c}");
+        }
+        joint.decoding = Decoding { temperature: 1.7, collision_penalty: 0.25 };
+        assert_eq!(ModelMetadata::from_json(Some(&joint.to_json())).unwrap().decoding, joint.decoding);
+        let mut air = ModelMetadata::new(ModelKind::Air, "t", "1", RasterConfig::default(), anchors());
+        air.decoding.temperature = 2.0;
+        assert!(refused(&air).contains("no joint decoding"));
+    }
+
+    #[test]
+    fn new_metadata_replaces_the_old_in_an_onnx_file() {
+        use crate::service::server::DEFAULT_AIR2;
+        let mut m = ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap();
+        m.decoding = Decoding { temperature: 2.0, collision_penalty: 0.5 };
+        m.version = "calibrated".into();
+        let rewritten = m.write_into_onnx(DEFAULT_AIR2).unwrap();
+        assert_eq!(ModelMetadata::from_onnx(&rewritten).unwrap(), m);
+        use prost::Message;
+        let (a, b) = (
+            crate::proto::onnx::ModelProto::decode(DEFAULT_AIR2).unwrap(),
+            crate::proto::onnx::ModelProto::decode(rewritten.as_slice()).unwrap(),
+        );
+        assert_eq!(a.graph, b.graph, "weights and graph untouched");
+        assert_eq!(b.metadata_props.iter().filter(|p| p.key.as_deref() == Some(METADATA_KEY)).count(), 1);
+        m.decoding.temperature = -1.0;
+        assert!(m.write_into_onnx(DEFAULT_AIR2).is_err(), "what the server would refuse is never written");
     }
 
     #[test]

@@ -6,7 +6,8 @@
 //!   features and one-hot types for one request's images, as [`Rows`];
 //! - a [`Backend`] ([`OrtBackend`]) that runs any batch of rows;
 //! - decoding ([`AirSpec::decode`], [`JointSpec::decode`]): masked softmax,
-//!   the joint grid of DESIGN §6, agent frame to world.
+//!   the joint grid of DESIGN §6 (with the model's fitted temperature and
+//!   collision penalty, `contract::Decoding`), agent frame to world.
 //!
 //! [`AirModel`] and [`JointModel`] chain the three for one scene at a time.
 //! Everything a spec needs comes from the model's metadata (the contract),
@@ -88,17 +89,25 @@ fn softmax(v: &[f32]) -> Vec<f32> {
 /// averaged with agent 0's, over the `n0 x n1` real cells, softmaxed;
 /// returns (probability, i, j) for every cell, most likely first.
 pub fn joint_grid(j0: &[f32], j1: &[f32], k: usize, n0: usize, n1: usize) -> Vec<(f32, usize, usize)> {
-    let mut cells = joint_probabilities(j0, j1, k, n0, n1);
+    let mut cells = joint_probabilities(j0, j1, k, n0, n1, 1.0);
     cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
     cells
 }
 
-/// [`joint_grid`] in row-major cell order (unsorted).
-fn joint_probabilities(j0: &[f32], j1: &[f32], k: usize, n0: usize, n1: usize) -> Vec<(f32, usize, usize)> {
+/// [`joint_grid`] in row-major cell order (unsorted), the averaged logits
+/// divided by `temperature`.
+fn joint_probabilities(
+    j0: &[f32],
+    j1: &[f32],
+    k: usize,
+    n0: usize,
+    n1: usize,
+    temperature: f32,
+) -> Vec<(f32, usize, usize)> {
     let mut cells: Vec<(f32, usize, usize)> = Vec::with_capacity(n0 * n1);
     for i in 0..n0 {
         for j in 0..n1 {
-            cells.push(((j0[i * k + j] + j1[j * k + i]) / 2.0, i, j));
+            cells.push(((j0[i * k + j] + j1[j * k + i]) / (2.0 * temperature), i, j));
         }
     }
     let p = softmax(&cells.iter().map(|c| c.0).collect::<Vec<_>>());
@@ -128,6 +137,46 @@ pub fn read_metadata(bytes: &[u8], opts: &SessionOptions) -> Result<ModelMetadat
     let session = session_from_memory(bytes, opts)?;
     let json = session.metadata().map_err(|e| InferenceError::Run(e.to_string()))?.custom(METADATA_KEY);
     Ok(ModelMetadata::from_json(json.as_deref())?)
+}
+
+/// Most joint cells checked for collisions per pair; the rest (only reached
+/// when nearly every likely pair collides) keep their order unchecked, so a
+/// degenerate scene costs at most this many path tests.
+const COLLISION_CHECKS: usize = 256;
+
+/// The metric's 2 Hz steps (t = 0.5, 1.0 … 8.0 s), where collisions count.
+fn collision_steps() -> impl Iterator<Item = usize> {
+    (4..FUTURE_STEPS).step_by(5)
+}
+
+/// The `num_modes` best of `cells` (sorted by descending probability) after
+/// multiplying the confidence of every cell for which `collides(i, j)` by
+/// `penalty` (DESIGN §6 plus `contract::Decoding`). Exact within the first
+/// [`COLLISION_CHECKS`] cells: a penalty only lowers a score, so once
+/// `num_modes` scores beat the next cell's probability nothing further can
+/// enter.
+fn rank_with_penalty(
+    cells: &[(f32, usize, usize)],
+    num_modes: usize,
+    penalty: f32,
+    mut collides: impl FnMut(usize, usize) -> bool,
+) -> Vec<(f32, usize, usize)> {
+    if penalty >= 1.0 {
+        return cells.iter().take(num_modes).copied().collect();
+    }
+    let mut ranked: Vec<(f32, usize, usize)> = Vec::new();
+    for (checked, &(p, i, j)) in cells.iter().enumerate() {
+        let settled = ranked.len() >= num_modes && ranked[num_modes - 1].0 >= p;
+        if settled {
+            break;
+        }
+        let score = if checked < COLLISION_CHECKS && collides(i, j) { p * penalty } else { p };
+        // Insert after equal scores: ties keep the grid's order.
+        let at = ranked.partition_point(|r| r.0 >= score);
+        ranked.insert(at, (score, i, j));
+    }
+    ranked.truncate(num_modes);
+    ranked
 }
 
 fn world_trajectory(frame: &AgentFrame, flat: &[f32]) -> Vec<[f64; 2]> {
@@ -243,9 +292,13 @@ impl JointSpec {
     /// same raster, raster mode and anchors, so anchor i means the same.
     pub fn check_ensemble(&self, other: &ModelMetadata) -> Result<(), InferenceError> {
         let m = &self.metadata;
-        if other.raster != m.raster || other.raster_mode != m.raster_mode || other.anchors != m.anchors {
+        if other.raster != m.raster
+            || other.raster_mode != m.raster_mode
+            || other.anchors != m.anchors
+            || other.decoding != m.decoding
+        {
             return Err(InferenceError::Contract(ContractError::Mismatch(format!(
-                "ensemble member {} {} differs from {} {} in raster config, raster mode or anchors",
+                "ensemble member {} {} differs from {} {} in raster config, raster mode, anchors or decoding",
                 other.name, other.version, m.name, m.version
             ))));
         }
@@ -284,41 +337,61 @@ impl JointSpec {
 
     /// Decodes the outputs of one or more models (an ensemble: joint and
     /// marginal probabilities and each anchor's trajectory are averaged over
-    /// the models) for `pair`, keeping the `num_modes` best joint modes.
+    /// the models) for `pair`, keeping the `num_modes` best joint modes
+    /// under the model's `decoding` (temperature, collision penalty).
     pub fn decode(&self, scene: &Scene, pair: [usize; 2], outs: &[Outputs], num_modes: usize) -> JointPrediction {
         let k_all = self.metadata.num_anchors;
+        let decoding = self.metadata.decoding;
         let counts = pair.map(|a| self.metadata.anchors.get(scene.agents[a].agent_type).map_or(0, |h| h.count()));
         let frames = pair.map(|a| AgentFrame::new(&scene.current_state(a)));
         let m = outs.len() as f32;
-        // Mean over models of each anchor's agent-frame trajectory.
-        let mean_traj = |row: usize, anchor: usize| -> Vec<[f64; 2]> {
-            let mut acc = vec![0f32; FUTURE_STEPS * 2];
-            for o in outs {
-                for (s, v) in acc.iter_mut().zip(o.row_trajectory(row, anchor)) {
-                    *s += v / m;
-                }
-            }
-            world_trajectory(&frames[row], &acc)
+        // Mean over models of each anchor's agent-frame trajectory, in world
+        // coordinates, computed once per anchor.
+        let mut cache: [Vec<Option<Vec<[f64; 2]>>>; 2] = [vec![None; counts[0]], vec![None; counts[1]]];
+        let mut mean_traj = |row: usize, anchor: usize| -> Vec<[f64; 2]> {
+            cache[row][anchor]
+                .get_or_insert_with(|| {
+                    let mut acc = vec![0f32; FUTURE_STEPS * 2];
+                    for o in outs {
+                        for (s, v) in acc.iter_mut().zip(o.row_trajectory(row, anchor)) {
+                            *s += v / m;
+                        }
+                    }
+                    world_trajectory(&frames[row], &acc)
+                })
+                .clone()
         };
         let mut cells = vec![(0f32, 0usize, 0usize); counts[0] * counts[1]];
         for o in outs {
-            for (acc, c) in
-                cells.iter_mut().zip(joint_probabilities(o.row_joint(0), o.row_joint(1), k_all, counts[0], counts[1]))
-            {
+            for (acc, c) in cells.iter_mut().zip(joint_probabilities(
+                o.row_joint(0),
+                o.row_joint(1),
+                k_all,
+                counts[0],
+                counts[1],
+                decoding.temperature,
+            )) {
                 *acc = (acc.0 + c.0 / m, c.1, c.2);
             }
         }
         cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
-        let modes = cells
+        let sizes = pair.map(|a| {
+            let s = scene.current_state(a);
+            (f64::from(s.length), f64::from(s.width))
+        });
+        let ranked = rank_with_penalty(&cells, num_modes, decoding.collision_penalty, |i, j| {
+            let (a, b) = (mean_traj(0, i), mean_traj(1, j));
+            crate::motion_metrics::paths_overlap(&a, sizes[0], &b, sizes[1], collision_steps())
+        });
+        let modes = ranked
             .iter()
-            .take(num_modes)
             .map(|&(p, i, j)| JointMode {
                 confidence: p,
                 anchors: [i, j],
                 trajectories: [mean_traj(0, i), mean_traj(1, j)],
             })
             .collect();
-        let marginal = |row: usize| {
+        let mut marginal = |row: usize| {
             let mut p = vec![0f32; counts[row]];
             for o in outs {
                 for (acc, v) in p.iter_mut().zip(softmax(&o.row_logits(row)[..counts[row]])) {
@@ -438,9 +511,34 @@ mod tests {
             o
         };
         let (a, b) = (mk(2.0), mk(-2.0));
-        let pa = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2);
-        let pb = joint_probabilities(b.row_joint(0), b.row_joint(1), k, 1, 2);
+        let pa = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2, 1.0);
+        let pb = joint_probabilities(b.row_joint(0), b.row_joint(1), k, 1, 2, 1.0);
         assert!(pa[1].0 > 0.6 && pb[1].0 < 0.4);
         assert!(((pa[1].0 + pb[1].0) / 2.0 - 0.5).abs() < 1e-6);
+        // A temperature flattens (above 1) or sharpens (below 1) the grid.
+        let hot = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2, 4.0);
+        let cold = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2, 0.25);
+        assert!(hot[1].0 > 0.5 && hot[1].0 < pa[1].0 && cold[1].0 > pa[1].0, "{hot:?} {pa:?} {cold:?}");
+    }
+
+    #[test]
+    fn colliding_pairs_rank_below_ones_that_pass() {
+        let cells = [(0.4, 0, 0), (0.3, 0, 1), (0.2, 1, 0), (0.1, 1, 1)];
+        // Off: the grid's order, nothing checked.
+        let off = rank_with_penalty(&cells, 3, 1.0, |_, _| panic!("not checked when off"));
+        assert_eq!(off, cells[..3]);
+        // (0, 0) collides: at penalty 0.4 it scores 0.16, below (0, 1) and
+        // (1, 0).
+        let mut checked = Vec::new();
+        let r = rank_with_penalty(&cells, 2, 0.4, |i, j| {
+            checked.push((i, j));
+            (i, j) == (0, 0)
+        });
+        assert_eq!(r, [(0.3, 0, 1), (0.2, 1, 0)]);
+        assert_eq!(checked, [(0, 0), (0, 1), (1, 0)], "(1, 1) at 0.1 cannot enter the top 2");
+        // Every pair collides: the order is kept, scaled.
+        let all = rank_with_penalty(&cells, 4, 0.1, |_, _| true);
+        assert_eq!(all.iter().map(|c| (c.1, c.2)).collect::<Vec<_>>(), [(0, 0), (0, 1), (1, 0), (1, 1)]);
+        assert!((all[0].0 - 0.04).abs() < 1e-7);
     }
 }

@@ -1,9 +1,12 @@
-//! Oriented boxes and their overlap, for the overlap rate.
+//! Oriented boxes and their overlap, for the overlap rate, and the same test
+//! between two predicted paths, which the server's joint decoding uses to
+//! demote pairs of futures that run into each other (`paths_overlap`): one
+//! geometry, so "overlap" means the same to the metric and to the model.
 //!
 //! Two boxes overlap when their intersection has positive area (touching
 //! edges do not count), as in the official `Polygon2d` test.
 
-pub(crate) type Point = [f64; 2];
+pub type Point = [f64; 2];
 
 /// An oriented box as its 4 corners, counter-clockwise.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -30,6 +33,46 @@ impl OrientedBox {
         }
         intersection_area(&self.corners, &other.corners) > 0.0
     }
+}
+
+/// Heading of a predicted path at a point, from its neighbours: forward
+/// difference at the start, backward at the end, else the circular mean of
+/// the two (`AverageAngle` of the official utils).
+pub(crate) fn path_heading(path: &[[f64; 2]], i: usize) -> f64 {
+    let angle = |a: [f64; 2], b: [f64; 2]| (b[1] - a[1]).atan2(b[0] - a[0]);
+    if i == 0 {
+        angle(path[0], path[1])
+    } else if i == path.len() - 1 {
+        angle(path[i - 1], path[i])
+    } else {
+        let (next, prev) = (angle(path[i], path[i + 1]), angle(path[i - 1], path[i]));
+        (next.sin() + prev.sin()).atan2(next.cos() + prev.cos())
+    }
+}
+
+/// Whether two agents' boxes, moving along `a` and `b` (world points, one per
+/// future step) with their (length, width), overlap at any of `steps`. The
+/// heading at a step is the path's, as the overlap rate takes it.
+pub fn paths_overlap(
+    a: &[Point],
+    size_a: (f64, f64),
+    b: &[Point],
+    size_b: (f64, f64),
+    steps: impl IntoIterator<Item = usize>,
+) -> bool {
+    if a.len() < 2 || b.len() < 2 {
+        return false;
+    }
+    let reach = (size_a.0.hypot(size_a.1) + size_b.0.hypot(size_b.1)) / 2.0;
+    steps.into_iter().filter(|&s| s < a.len() && s < b.len()).any(|s| {
+        // Farther apart than the two half-diagonals: no corner can touch.
+        if (a[s][0] - b[s][0]).hypot(a[s][1] - b[s][1]) > reach {
+            return false;
+        }
+        let box_a = OrientedBox::new(a[s], path_heading(a, s), size_a.0, size_a.1);
+        let box_b = OrientedBox::new(b[s], path_heading(b, s), size_b.0, size_b.1);
+        box_a.overlaps(&box_b)
+    })
 }
 
 /// [min_x, min_y, max_x, max_y].
@@ -111,5 +154,19 @@ mod tests {
         assert!((intersection_area(&e.corners, &f.corners) - 4.0).abs() < 1e-6);
         // A zero-size box (an invalid state's) never overlaps.
         assert!(!a.overlaps(&OrientedBox::new([0.0, 0.0], 0.0, 0.0, 0.0)));
+    }
+
+    #[test]
+    fn paths_overlap_where_the_boxes_meet() {
+        // Two 4 x 2 m cars on the x axis, one driving at 10 m/s from x = 0,
+        // the other standing... then at x = 30: they meet near step 30.
+        let moving: Vec<Point> = (0..80).map(|t| [t as f64, 0.0]).collect();
+        let parked: Vec<Point> = (0..80).map(|t| [30.0 + 1e-3 * t as f64, 0.0]).collect();
+        let beside: Vec<Point> = (0..80).map(|t| [30.0 + 1e-3 * t as f64, 2.5]).collect();
+        let car = (4.0, 2.0);
+        assert!(paths_overlap(&moving, car, &parked, car, 0..80));
+        assert!(!paths_overlap(&moving, car, &parked, car, 0..20), "apart until step 26");
+        assert!(!paths_overlap(&moving, car, &beside, car, 0..80), "a lane apart");
+        assert!(!paths_overlap(&moving[..1], car, &parked, car, 0..80), "a point has no heading");
     }
 }

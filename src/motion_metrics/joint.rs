@@ -8,7 +8,7 @@
 
 use super::MetricsConfig;
 use super::StepConfig;
-use super::geometry::OrientedBox;
+use super::geometry::{OrientedBox, path_heading};
 use super::ground_truth::Track;
 use super::precision::{Bucket, Sample};
 use super::predictions::Mode;
@@ -208,21 +208,6 @@ impl JointPrediction<'_> {
             soft.num_ground_truth = 1;
         }
         Some(PrecisionSamples { bucket: shape.bucket(), hard, soft })
-    }
-}
-
-/// Heading of a predicted path at a point, from its neighbours: forward
-/// difference at the start, backward at the end, else the circular mean of
-/// the two (`AverageAngle` of the official utils).
-fn path_heading(path: &[[f64; 2]], i: usize) -> f64 {
-    let angle = |a: [f64; 2], b: [f64; 2]| (b[1] - a[1]).atan2(b[0] - a[0]);
-    if i == 0 {
-        angle(path[0], path[1])
-    } else if i == path.len() - 1 {
-        angle(path[i - 1], path[i])
-    } else {
-        let (next, prev) = (angle(path[i], path[i + 1]), angle(path[i - 1], path[i]));
-        (next.sin() + prev.sin()).atan2(next.cos() + prev.cos())
     }
 }
 

@@ -44,6 +44,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 pub use config::{MetricsConfig, StepConfig};
+pub use geometry::paths_overlap;
 pub use predictions::{JointMode, Predictions, ScenarioPrediction};
 pub use report::{Breakdown, Inputs, MetricValues, MetricsReport, ScenarioInput};
 pub use trajectory_type::TrajectoryType;

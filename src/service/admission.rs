@@ -77,7 +77,12 @@ impl Drop for Waiter<'_> {
 
 impl QueueWait {
     /// `target`: `None` turns the overload rule off (only `hard` applies).
-    pub fn new(target: Option<Duration>, hard: Option<Duration>, standing_above: usize, standing_for: Duration) -> Self {
+    pub fn new(
+        target: Option<Duration>,
+        hard: Option<Duration>,
+        standing_above: usize,
+        standing_for: Duration,
+    ) -> Self {
         Self {
             target,
             hard,

@@ -38,11 +38,11 @@ const MODES: usize = 6;
 const CV_VARIANTS: [(f64, f64, f64); MODES] =
     [(1.0, 0.0, 0.4), (0.6, 0.0, 0.15), (1.25, 0.0, 0.15), (1.0, 0.2, 0.1), (1.0, -0.2, 0.1), (0.2, 0.0, 0.1)];
 
-struct Case {
-    id: String,
+pub(crate) struct Case {
+    pub id: String,
     record: Vec<u8>,
-    scene: Scene,
-    pair: [usize; 2],
+    pub scene: Scene,
+    pub pair: [usize; 2],
 }
 
 /// Constant speed and yaw rate from the current state.
@@ -129,13 +129,13 @@ async fn marginal_product(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPred
 }
 
 #[derive(Clone, Copy)]
-enum Kind {
+pub(crate) enum Kind {
     Joint,
     MarginalProduct,
 }
 
 /// Runs one method over every case, `concurrency` requests at a time.
-async fn run_method(
+pub(crate) async fn run_method(
     name: &str,
     pipeline: Arc<Pipeline>,
     cases: Arc<Vec<Case>>,
@@ -167,7 +167,7 @@ async fn run_method(
 }
 
 /// The AIR model and the AIR² models of `dir`, by file name.
-fn models(dir: &Path) -> anyhow::Result<(ModelSource, Vec<(ModelSource, RasterMode)>)> {
+pub(crate) fn models(dir: &Path) -> anyhow::Result<(ModelSource, Vec<(ModelSource, RasterMode)>)> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -193,7 +193,7 @@ fn models(dir: &Path) -> anyhow::Result<(ModelSource, Vec<(ModelSource, RasterMo
     Ok((air.remove(0), joint))
 }
 
-fn table(reports: &BTreeMap<String, MetricsReport>, order: &[String]) -> String {
+pub(crate) fn table(reports: &BTreeMap<String, MetricsReport>, order: &[String]) -> String {
     let mut md = String::from(
         "| method | mAP | soft mAP | minADE (m) | minFDE (m) | miss rate | overlap rate |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
@@ -215,14 +215,15 @@ pub struct EvalArgs {
     pub concurrency: usize,
 }
 
-pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
-    let (air, joint_models) = models(&args.models)?;
+/// Every scenario of `path` with a predictable `objects_of_interest` pair,
+/// and how many had none.
+pub(crate) fn load_cases(path: &Path) -> anyhow::Result<(Vec<Case>, usize)> {
     let mut cases = Vec::new();
     let mut skipped = 0usize;
-    for (i, rec) in air2::tfrecord::RecordReader::open(&args.scenarios)?.enumerate() {
+    for (i, rec) in air2::tfrecord::RecordReader::open(path)?.enumerate() {
         let record = rec?;
         let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")
-            .with_context(|| format!("{} record {i}", args.scenarios.display()))?;
+            .with_context(|| format!("{} record {i}", path.display()))?;
         match scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest") {
             Ok(pair) => cases.push(Case { id: scene.scenario_id.clone(), record, scene, pair }),
             Err(e) => {
@@ -232,8 +233,24 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         }
     }
     if cases.is_empty() {
-        bail!("{}: no scenario with a predictable objects_of_interest pair", args.scenarios.display());
+        bail!("{}: no scenario with a predictable objects_of_interest pair", path.display());
     }
+    Ok((cases, skipped))
+}
+
+/// A server config that queues every scene at once and sheds none.
+pub(crate) fn eval_config(concurrency: usize, scenes: usize) -> Config {
+    let mut cfg = Config::default();
+    cfg.server.max_concurrent_requests = concurrency;
+    cfg.server.max_queued_requests = scenes;
+    cfg.server.max_queue_wait_ms = 0;
+    cfg.server.queue_target_ms = 0;
+    cfg
+}
+
+pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    let (air, joint_models) = models(&args.models)?;
+    let (cases, skipped) = load_cases(&args.scenarios)?;
     tracing::info!(scenarios = cases.len(), skipped, "evaluating");
     let scenes: Vec<Scene> = cases.iter().map(|c| c.scene.clone()).collect();
     let cases = Arc::new(cases);
@@ -253,12 +270,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         methods.push(("ensemble".into(), members));
     }
 
-    let mut cfg = Config::default();
-    cfg.server.max_concurrent_requests = args.concurrency;
-    cfg.server.max_queued_requests = cases.len();
-    // An evaluation queues every scene at once and must shed none.
-    cfg.server.max_queue_wait_ms = 0;
-    cfg.server.queue_target_ms = 0;
+    let cfg = eval_config(args.concurrency, cases.len());
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let mut all: Vec<(String, Predictions)> =
         vec![("const_velocity".into(), Predictions { scenarios: cases.iter().map(const_velocity).collect() })];

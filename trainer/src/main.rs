@@ -4,12 +4,14 @@
 //! can inspect scenario files.
 
 mod anchors_cmd;
+mod calibrate;
 mod eval;
 mod examples;
 mod joint;
 mod model;
 mod plot;
 mod score;
+mod sensitivity;
 mod simulate;
 mod train;
 
@@ -112,6 +114,49 @@ enum Command {
         #[arg(long)]
         concurrency: Option<usize>,
     },
+    /// Fit an AIR² model's joint decoding (softmax temperature, collision
+    /// penalty) on validation scenes by mAP, through the server's pipeline;
+    /// writes a copy of the model carrying the best, and prints the grid.
+    Calibrate {
+        /// Folder with one AIR model and the AIR² model (*.onnx; the first
+        /// AIR² by file name is calibrated).
+        #[arg(long)]
+        models: PathBuf,
+        /// Validation scenarios (TFRecord), never the test scenes.
+        #[arg(long)]
+        scenarios: PathBuf,
+        /// The calibrated AIR² model to write (.onnx).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_delimiter = ',', default_value = "0.5,0.75,1,1.5,2,3,5")]
+        temperatures: Vec<f32>,
+        #[arg(long, value_delimiter = ',', default_value = "1,0.5,0.2,0.05,0")]
+        penalties: Vec<f32>,
+        /// Version of the written model (default: the input's).
+        #[arg(long)]
+        version: Option<String>,
+        /// Requests in flight at once (default: 2 per core).
+        #[arg(long)]
+        concurrency: Option<usize>,
+    },
+    /// The metric-loss sensitivity analysis (DESIGN §7): blend an AIR²
+    /// model's confidences, then its trajectories, towards the ground truth
+    /// on validation scenes and print the loss weights w_cls / w_reg that
+    /// the mAP gains suggest.
+    Sensitivity {
+        /// Folder with one AIR model and the AIR² model (*.onnx).
+        #[arg(long)]
+        models: PathBuf,
+        /// Validation scenarios (TFRecord).
+        #[arg(long)]
+        scenarios: PathBuf,
+        /// How far each blend moves towards the ground truth.
+        #[arg(long, default_value_t = 0.1)]
+        alpha: f64,
+        /// Also write the numbers as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Score joint predictions with the official WOMD interaction metrics
     /// (minADE, minFDE, miss rate, overlap rate, mAP per type and horizon);
     /// prints the metrics JSON.
@@ -192,6 +237,20 @@ fn main() -> anyhow::Result<()> {
             out,
             concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
         }),
+        Command::Calibrate { models, scenarios, out, temperatures, penalties, version, concurrency } => {
+            calibrate::run(&calibrate::CalibrateArgs {
+                models,
+                scenarios,
+                out,
+                temperatures,
+                penalties,
+                version,
+                concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
+            })
+        }
+        Command::Sensitivity { models, scenarios, alpha, out } => {
+            sensitivity::run(&sensitivity::SensitivityArgs { models, scenarios, alpha, out })
+        }
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
         Command::Anchors { shards, out, png, seed } => {
             let (set, sizes) = anchors_cmd::fit(&shards, seed)?;

@@ -1,0 +1,221 @@
+//! `air2-train sensitivity`: the metric-loss sensitivity analysis of DESIGN
+//! §7, which sets the AIR² loss weights w_cls / w_reg from what each loss is
+//! worth in mAP.
+//!
+//! On validation scenes, the AIR² model's full joint grid (every anchor pair
+//! with its probability and both trajectories, from the library's
+//! `JointModel`, the server's decoding with the plain softmax) is blended
+//! towards the ground truth by alpha, once per loss:
+//! - classification: p' = (1 - alpha) p + alpha onehot(i*, j*), which lowers
+//!   L_cls = -log p[i*, j*] + L_m (DESIGN §7, w_m = 1);
+//! - regression: the assigned modes' trajectories x' = (1 - alpha) x +
+//!   alpha x_gt, which lowers L_reg (half the masked squared error of mode
+//!   i* for agent 0 plus mode j* for agent 1).
+//!
+//! Each blend is scored with the official joint metrics; the mAP gained per
+//! unit of loss removed, per loss, gives the suggested ratio w_cls / w_reg.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use air2::contract::{Decoding, ModelMetadata};
+use air2::frame::future_in_agent_frame;
+use air2::inference::{AirModel, JointModel};
+use air2::motion_metrics::{JointMode, MetricsConfig, Predictions, ScenarioPrediction, score};
+use air2::runtime::SessionOptions;
+use air2::scene::{FUTURE_STEPS, Scene};
+
+use crate::eval::{load_cases, models};
+
+pub struct SensitivityArgs {
+    pub models: PathBuf,
+    pub scenarios: PathBuf,
+    pub alpha: f64,
+    pub out: Option<PathBuf>,
+}
+
+/// One scene's full joint grid and its ground truth.
+#[derive(Clone)]
+struct Grid {
+    id: String,
+    object_ids: Vec<i64>,
+    /// (probability, i, j) for every real anchor pair.
+    cells: Vec<(f64, usize, usize)>,
+    /// World-frame trajectory of each anchor, per agent.
+    trajectories: [Vec<Vec<[f64; 2]>>; 2],
+    /// Ground truth (world) and validity per future step, per agent.
+    truth: [Vec<[f64; 2]>; 2],
+    valid: [Vec<bool>; 2],
+    /// The ground-truth anchors (i*, j*).
+    star: [usize; 2],
+}
+
+impl Grid {
+    fn p(&self, i: usize, j: usize) -> f64 {
+        self.cells.iter().find(|c| (c.1, c.2) == (i, j)).map_or(0.0, |c| c.0)
+    }
+
+    /// L_cls = -log p[i*, j*] + L_m, with L_m = -log sum_j p[i*, j] -
+    /// log sum_i p[i, j*] (DESIGN §7).
+    fn cls_loss(&self) -> f64 {
+        let [a, b] = self.star;
+        let row: f64 = self.cells.iter().filter(|c| c.1 == a).map(|c| c.0).sum();
+        let col: f64 = self.cells.iter().filter(|c| c.2 == b).map(|c| c.0).sum();
+        let floor = |x: f64| x.max(1e-12);
+        -floor(self.p(a, b)).ln() - floor(row).ln() - floor(col).ln()
+    }
+
+    /// L_reg: half the masked squared error of the assigned modes (metres²).
+    fn reg_loss(&self) -> f64 {
+        (0..2)
+            .map(|k| {
+                let x = &self.trajectories[k][self.star[k]];
+                (0..FUTURE_STEPS)
+                    .filter(|&t| self.valid[k][t])
+                    .map(|t| (x[t][0] - self.truth[k][t][0]).powi(2) + (x[t][1] - self.truth[k][t][1]).powi(2))
+                    .sum::<f64>()
+                    / 2.0
+            })
+            .sum()
+    }
+
+    /// The classification blend: alpha of the mass moved onto (i*, j*).
+    fn blend_cls(&self, alpha: f64) -> Grid {
+        let mut g = self.clone();
+        for c in &mut g.cells {
+            c.0 = (1.0 - alpha) * c.0 + if (c.1, c.2) == (self.star[0], self.star[1]) { alpha } else { 0.0 };
+        }
+        g
+    }
+
+    /// The regression blend: the assigned modes moved alpha of the way to
+    /// the ground truth (valid steps only).
+    fn blend_reg(&self, alpha: f64) -> Grid {
+        let mut g = self.clone();
+        for k in 0..2 {
+            let x = &mut g.trajectories[k][self.star[k]];
+            for t in (0..FUTURE_STEPS).filter(|&t| self.valid[k][t]) {
+                for (v, truth) in x[t].iter_mut().zip(self.truth[k][t]) {
+                    *v = (1.0 - alpha) * *v + alpha * truth;
+                }
+            }
+        }
+        g
+    }
+
+    /// The top `modes` pairs, as a predictions-file scenario.
+    fn prediction(&self, modes: usize) -> ScenarioPrediction {
+        let mut cells = self.cells.clone();
+        cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+        ScenarioPrediction {
+            scenario_id: self.id.clone(),
+            object_ids: self.object_ids.clone(),
+            modes: cells
+                .iter()
+                .take(modes)
+                .map(|&(p, i, j)| JointMode {
+                    confidence: p,
+                    trajectories: vec![self.trajectories[0][i].clone(), self.trajectories[1][j].clone()],
+                })
+                .collect(),
+        }
+    }
+}
+
+/// mAP and the mean losses of a set of grids.
+fn measure(grids: &[Grid], scenes: &[Scene]) -> anyhow::Result<(f64, f64, f64)> {
+    let predictions = Predictions { scenarios: grids.iter().map(|g| g.prediction(6)).collect() };
+    let report = score(scenes, &predictions, &MetricsConfig::default())?;
+    let n = grids.len() as f64;
+    Ok((
+        report.map_averaged,
+        grids.iter().map(Grid::cls_loss).sum::<f64>() / n,
+        grids.iter().map(Grid::reg_loss).sum::<f64>() / n,
+    ))
+}
+
+pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.alpha > 0.0 && args.alpha < 1.0, "--alpha {} is not in (0, 1)", args.alpha);
+    let (air, joint_models) = models(&args.models)?;
+    let opts = SessionOptions::default();
+    // The losses are defined on the plain softmax: drop any fitted decoding.
+    let mut meta = ModelMetadata::from_onnx(&joint_models[0].0.bytes)?;
+    meta.decoding = Decoding::default();
+    let bytes = meta.write_into_onnx(&joint_models[0].0.bytes)?;
+    let mut model = JointModel::load(&bytes, Some(AirModel::load(&air.bytes, &opts)?), &opts)?;
+    let (cases, skipped) = load_cases(&args.scenarios)?;
+    tracing::info!(scenarios = cases.len(), skipped, "sensitivity");
+    let bar = crate::train::progress(cases.len() as u64, "scenarios");
+    let mut grids = Vec::new();
+    let mut scenes = Vec::new();
+    for c in &cases {
+        let s = &c.scene;
+        let counts = c.pair.map(|a| meta.anchors.get(s.agents[a].agent_type).map_or(0, |h| h.count()));
+        let full = model.predict(s, c.pair, counts[0] * counts[1]).with_context(|| format!("scenario {}", c.id))?;
+        let mut trajectories = [vec![Vec::new(); counts[0]], vec![Vec::new(); counts[1]]];
+        for m in &full.modes {
+            for k in 0..2 {
+                trajectories[k][m.anchors[k]] = m.trajectories[k].clone();
+            }
+        }
+        let mut star = [0; 2];
+        let mut truth = [Vec::new(), Vec::new()];
+        let mut valid = [Vec::new(), Vec::new()];
+        for k in 0..2 {
+            let a = c.pair[k];
+            let (points, mask) = future_in_agent_frame(s, a);
+            star[k] = meta.anchors.nearest_anchor(s.agents[a].agent_type, &points, &mask)?;
+            let future = s.future(a);
+            truth[k] = (0..FUTURE_STEPS).map(|t| future.get(t).map_or([0.0; 2], |st| [st.x, st.y])).collect();
+            valid[k] = (0..FUTURE_STEPS).map(|t| future.get(t).is_some_and(|st| st.valid)).collect();
+        }
+        grids.push(Grid {
+            id: c.id.clone(),
+            object_ids: c.pair.map(|a| s.agents[a].id).to_vec(),
+            cells: full.modes.iter().map(|m| (f64::from(m.confidence), m.anchors[0], m.anchors[1])).collect(),
+            trajectories,
+            truth,
+            valid,
+            star,
+        });
+        scenes.push(s.clone());
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    let (map0, cls0, reg0) = measure(&grids, &scenes)?;
+    let cls: Vec<Grid> = grids.iter().map(|g| g.blend_cls(args.alpha)).collect();
+    let reg: Vec<Grid> = grids.iter().map(|g| g.blend_reg(args.alpha)).collect();
+    let (map_c, cls_c, _) = measure(&cls, &scenes)?;
+    let (map_r, _, reg_r) = measure(&reg, &scenes)?;
+    let gain_cls = (map_c - map0) / (cls0 - cls_c);
+    let gain_reg = (map_r - map0) / (reg0 - reg_r);
+    let ratio = gain_cls / gain_reg;
+    let md = format!(
+        "Validation: {} scenes of `{}`; alpha {}.\n\n\
+         | run | mAP | L_cls | L_reg (m²) | mAP gain per unit of loss removed |\n\
+         | --- | ---: | ---: | ---: | ---: |\n\
+         | as predicted | {map0:.4} | {cls0:.4} | {reg0:.2} | |\n\
+         | confidences blended | {map_c:.4} | {cls_c:.4} | {reg0:.2} | {gain_cls:.3e} per unit of L_cls |\n\
+         | trajectories blended | {map_r:.4} | {cls0:.4} | {reg_r:.2} | {gain_reg:.3e} per unit of L_reg |\n\n\
+         Suggested w_cls / w_reg = {ratio:.1} (the paper: 60 / 1).\n",
+        cases.len(),
+        args.scenarios.display(),
+        args.alpha
+    );
+    if let Some(out) = &args.out {
+        let json = serde_json::json!({
+            "scenes": cases.len(), "alpha": args.alpha,
+            "as_predicted": {"map": map0, "cls_loss": cls0, "reg_loss": reg0},
+            "confidences_blended": {"map": map_c, "cls_loss": cls_c},
+            "trajectories_blended": {"map": map_r, "reg_loss": reg_r},
+            "map_gain_per_cls_loss": gain_cls, "map_gain_per_reg_loss": gain_reg,
+            "suggested_w_cls_over_w_reg": ratio,
+        });
+        std::fs::write(out, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    print!("{md}");
+    Ok(())
+}
