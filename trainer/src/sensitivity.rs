@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use air2::contract::{Decoding, ModelMetadata};
-use air2::frame::future_in_agent_frame;
+use air2::frame::{AgentFrame, future_in_agent_frame};
 use air2::inference::{AirModel, JointModel};
 use air2::motion_metrics::{JointMode, MetricsConfig, Predictions, ScenarioPrediction, score};
 use air2::runtime::SessionOptions;
@@ -49,7 +49,31 @@ struct Grid {
     valid: [Vec<bool>; 2],
     /// The ground-truth anchors (i*, j*).
     star: [usize; 2],
+    /// Mean distance (m) of the ground truth from its nearest anchor, over
+    /// the valid steps of both agents: how well the anchors cover it.
+    anchor_ade: f64,
+    /// Each agent's position now (world) and frame.
+    origin: [[f64; 2]; 2],
+    frames: [AgentFrame; 2],
 }
+
+/// A coarse manoeuvre at the last valid step, in the agent's frame: 0
+/// stationary (under 3 m travelled), 1 straight (within 2.5 m sideways), 2
+/// left, 3 right (the thresholds of the metric's trajectory buckets).
+fn manoeuvre(frame: &AgentFrame, p: [f64; 2]) -> usize {
+    let [x, y] = frame.to_agent(p[0], p[1]).map(f64::from);
+    if x.hypot(y) < 3.0 {
+        0
+    } else if y.abs() < 2.5 {
+        1
+    } else if y > 0.0 {
+        2
+    } else {
+        3
+    }
+}
+
+const MANOEUVRES: [&str; 4] = ["stationary", "straight", "left", "right"];
 
 impl Grid {
     fn p(&self, i: usize, j: usize) -> f64 {
@@ -102,6 +126,53 @@ impl Grid {
             }
         }
         g
+    }
+
+    /// Diagnostics of the grid: rank of the true cell (0 = top), its
+    /// probability, the top probability, the entropy (nats), and the mean
+    /// distance (m) of the assigned modes from the ground truth.
+    /// Per agent with a valid last step: (top cell's manoeuvre, the truth's).
+    fn manoeuvres(&self) -> Vec<(usize, usize)> {
+        let top = self.cells.iter().copied().fold((f64::NEG_INFINITY, 0, 0), |b, c| if c.0 > b.0 { c } else { b });
+        let anchors = [top.1, top.2];
+        (0..2)
+            .filter_map(|k| {
+                let last = (0..FUTURE_STEPS).rev().find(|&t| self.valid[k][t])?;
+                let f = &self.frames[k];
+                Some((manoeuvre(f, self.trajectories[k][anchors[k]][last]), manoeuvre(f, self.truth[k][last])))
+            })
+            .collect()
+    }
+
+    /// Per agent with a valid last step: (distance the top cell's future
+    /// travels from now, distance the truth travels), at the last valid step.
+    fn travel(&self) -> Vec<(f64, f64)> {
+        let top = self.cells.iter().copied().fold((f64::NEG_INFINITY, 0, 0), |b, c| if c.0 > b.0 { c } else { b });
+        let anchors = [top.1, top.2];
+        (0..2)
+            .filter_map(|k| {
+                let last = (0..FUTURE_STEPS).rev().find(|&t| self.valid[k][t])?;
+                let o = self.origin[k];
+                let d = |p: [f64; 2]| (p[0] - o[0]).hypot(p[1] - o[1]);
+                Some((d(self.trajectories[k][anchors[k]][last]), d(self.truth[k][last])))
+            })
+            .collect()
+    }
+
+    fn diagnostics(&self) -> [f64; 5] {
+        let p_true = self.p(self.star[0], self.star[1]);
+        let rank = self.cells.iter().filter(|c| c.0 > p_true).count() as f64;
+        let top = self.cells.iter().map(|c| c.0).fold(0.0, f64::max);
+        let entropy = -self.cells.iter().filter(|c| c.0 > 0.0).map(|c| c.0 * c.0.ln()).sum::<f64>();
+        let (mut sum, mut n) = (0.0, 0usize);
+        for k in 0..2 {
+            let x = &self.trajectories[k][self.star[k]];
+            for t in (0..FUTURE_STEPS).filter(|&t| self.valid[k][t]) {
+                sum += (x[t][0] - self.truth[k][t][0]).hypot(x[t][1] - self.truth[k][t][1]);
+                n += 1;
+            }
+        }
+        [rank, p_true, top, entropy, sum / n.max(1) as f64]
     }
 
     /// The top `modes` pairs, as a predictions-file scenario.
@@ -162,10 +233,17 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
         let mut star = [0; 2];
         let mut truth = [Vec::new(), Vec::new()];
         let mut valid = [Vec::new(), Vec::new()];
+        let (mut anchor_sum, mut anchor_n) = (0.0, 0usize);
         for k in 0..2 {
             let a = c.pair[k];
             let (points, mask) = future_in_agent_frame(s, a);
             star[k] = meta.anchors.nearest_anchor(s.agents[a].agent_type, &points, &mask)?;
+            let head = meta.anchors.get(s.agents[a].agent_type).context("a predicted type has anchors")?;
+            let anchor = &head.real()[star[k]];
+            for t in (0..FUTURE_STEPS).filter(|&t| mask[t]) {
+                anchor_sum += f64::from((anchor[t][0] - points[t][0]).hypot(anchor[t][1] - points[t][1]));
+                anchor_n += 1;
+            }
             let future = s.future(a);
             truth[k] = (0..FUTURE_STEPS).map(|t| future.get(t).map_or([0.0; 2], |st| [st.x, st.y])).collect();
             valid[k] = (0..FUTURE_STEPS).map(|t| future.get(t).is_some_and(|st| st.valid)).collect();
@@ -178,6 +256,12 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
             truth,
             valid,
             star,
+            anchor_ade: anchor_sum / anchor_n.max(1) as f64,
+            origin: c.pair.map(|a| {
+                let now = s.current_state(a);
+                [now.x, now.y]
+            }),
+            frames: c.pair.map(|a| AgentFrame::new(&s.current_state(a))),
         });
         scenes.push(s.clone());
         bar.inc(1);
@@ -192,6 +276,34 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
     let gain_cls = (map_c - map0) / (cls0 - cls_c);
     let gain_reg = (map_r - map0) / (reg0 - reg_r);
     let ratio = gain_cls / gain_reg;
+    // What the grids look like (DESIGN §7 aside): medians over scenes.
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let diag: Vec<[f64; 5]> = grids.iter().map(Grid::diagnostics).collect();
+    let col = |k: usize| median(diag.iter().map(|d| d[k]).collect());
+    let anchor_ade = median(grids.iter().map(|g| g.anchor_ade).collect());
+    let cells = median(grids.iter().map(|g| g.cells.len() as f64).collect());
+    let travel: Vec<(f64, f64)> = grids.iter().flat_map(Grid::travel).collect();
+    let predicted_travel = median(travel.iter().map(|t| t.0).collect());
+    let true_travel = median(travel.iter().map(|t| t.1).collect());
+    // Confusion of the top cell's manoeuvre against the truth's, per agent.
+    let mut confusion = [[0usize; 4]; 4];
+    for (p, t) in grids.iter().flat_map(Grid::manoeuvres) {
+        confusion[t][p] += 1;
+    }
+    let agreed: usize = (0..4).map(|k| confusion[k][k]).sum();
+    let total: usize = confusion.iter().flatten().sum();
+    let truth_mix: Vec<String> =
+        (0..4).map(|t| format!("{} {}", MANOEUVRES[t], confusion[t].iter().sum::<usize>())).collect();
+    let diagnostics = serde_json::json!({
+        "cells": cells, "true_cell_rank": col(0), "true_cell_probability": col(1),
+        "top_probability": col(2), "entropy_nats": col(3), "assigned_mode_ade_m": col(4),
+        "nearest_anchor_ade_m": anchor_ade,
+        "top_cell_travel_m": predicted_travel, "true_travel_m": true_travel,
+        "manoeuvres": MANOEUVRES, "manoeuvre_confusion_true_by_top_cell": confusion,
+    });
     let md = format!(
         "Validation: {} scenes of `{}`; alpha {}.\n\n\
          | run | mAP | L_cls | L_reg (m²) | mAP gain per unit of loss removed |\n\
@@ -199,10 +311,21 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
          | as predicted | {map0:.4} | {cls0:.4} | {reg0:.2} | |\n\
          | confidences blended | {map_c:.4} | {cls_c:.4} | {reg0:.2} | {gain_cls:.3e} per unit of L_cls |\n\
          | trajectories blended | {map_r:.4} | {cls0:.4} | {reg_r:.2} | {gain_reg:.3e} per unit of L_reg |\n\n\
-         Suggested w_cls / w_reg = {ratio:.1} (the paper: 60 / 1).\n",
+         Suggested w_cls / w_reg = {ratio:.1} (the paper: 60 / 1).\n\n\
+         The grids, medians over scenes: {cells} cells; the true cell ranks {rank} (0 = top) with \
+         probability {p_true:.4}; top probability {top:.4}; entropy {entropy:.2} nats; the assigned \
+         modes are {mode_ade:.2} m from the truth on average, its nearest anchors {anchor_ade:.2} m; \
+         the top cell's futures travel {predicted_travel:.1} m, the true ones {true_travel:.1} m. \
+         The top cell's manoeuvre is the truth's for {agreed} of {total} agents (truth: {mix}).\n",
         cases.len(),
         args.scenarios.display(),
-        args.alpha
+        args.alpha,
+        rank = col(0),
+        p_true = col(1),
+        top = col(2),
+        entropy = col(3),
+        mode_ade = col(4),
+        mix = truth_mix.join(", "),
     );
     if let Some(out) = &args.out {
         let json = serde_json::json!({
@@ -212,6 +335,7 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
             "trajectories_blended": {"map": map_r, "reg_loss": reg_r},
             "map_gain_per_cls_loss": gain_cls, "map_gain_per_reg_loss": gain_reg,
             "suggested_w_cls_over_w_reg": ratio,
+            "grid_medians": diagnostics,
         });
         std::fs::write(out, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", out.display()))?;

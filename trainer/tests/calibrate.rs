@@ -88,6 +88,13 @@ fn sensitivity_blends_lower_each_loss_and_suggest_a_weight_ratio() {
     let expected_cls = (f("confidences_blended", "map") - f("as_predicted", "map"))
         / (f("as_predicted", "cls_loss") - f("confidences_blended", "cls_loss"));
     assert!((g_cls - expected_cls).abs() < 1e-12);
+    // The grid diagnostics count every agent of both fixture scenes.
+    let confusion = &r["grid_medians"]["manoeuvre_confusion_true_by_top_cell"];
+    let counted: u64 =
+        confusion.as_array().unwrap().iter().flat_map(|row| row.as_array().unwrap()).map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(counted, 4, "{confusion}");
+    let rank = r["grid_medians"]["true_cell_rank"].as_f64().unwrap();
+    assert!(rank >= 0.0 && rank < r["grid_medians"]["cells"].as_f64().unwrap());
     if g_reg != 0.0 {
         assert!(
             (r["suggested_w_cls_over_w_reg"].as_f64().unwrap() - g_cls / g_reg).abs() < 1e-9 * (g_cls / g_reg).abs()
