@@ -3,8 +3,13 @@
 # scenes and copies them to models/. Every size is a variable so the same
 # script makes the shipped models and quick interim ones:
 #   SCENARIOS=1000 AIR_STEPS=300 AIR2_STEPS=150 scripts/train-default-models.sh
-# Output: $WORK/{data,runs}, models/air.onnx, models/air2.onnx, and
-# $WORK/train.log with each command's wall time.
+# After training, AIR²'s joint decoding is calibrated on VALIDATION_SCENES
+# scenes simulated with VALIDATION_SEED (never the training SEED, nor 9001,
+# the held-out seed of the model card), and the loss-weight sensitivity is
+# measured on them.
+# Output: $WORK/{data,runs}, models/air.onnx, models/air2.onnx (calibrated),
+# $WORK/runs/sensitivity.json, and $WORK/train.log with each command's wall
+# time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SCENARIOS=${SCENARIOS:-1000}
@@ -12,7 +17,16 @@ SEED=${SEED:-100}
 AIR_STEPS=${AIR_STEPS:-300}
 AIR2_STEPS=${AIR2_STEPS:-150}
 VERSION=${VERSION:-interim}
+W_CLS=${W_CLS:-60}
+VALIDATION_SCENES=${VALIDATION_SCENES:-300}
+VALIDATION_SEED=${VALIDATION_SEED:-7001}
+if [ "$VALIDATION_SEED" = "$SEED" ] || [ "$VALIDATION_SEED" = 9001 ]; then
+    echo "VALIDATION_SEED must differ from SEED and from the held-out seed 9001" >&2
+    exit 2
+fi
 WORK=${WORK:-target/default-models}
+# Where the finished models go (a scratch folder for a trial run).
+MODELS_OUT=${MODELS_OUT:-models}
 mkdir -p "$WORK/data" "$WORK/runs"
 cargo build --release -p air2-train --locked
 T=target/release/air2-train
@@ -42,8 +56,17 @@ name = "air2-joint"
 version = "$VERSION"
 steps = $AIR2_STEPS
 seed = $SEED
+w_cls = $W_CLS
 TOML
 step $T train-air2 --config "$WORK/joint.toml"
-cp "$WORK/runs/air/air.onnx" models/air.onnx
-cp "$WORK/runs/joint/air2.onnx" models/air2.onnx
-log "models/air.onnx $(stat -c %s models/air.onnx) bytes, models/air2.onnx $(stat -c %s models/air2.onnx) bytes"
+step $T simulate --scenarios "$VALIDATION_SCENES" --seed "$VALIDATION_SEED" --out "$WORK/data/validation.tfrecord"
+mkdir -p "$WORK/runs/trained"
+cp "$WORK/runs/air/air.onnx" "$WORK/runs/joint/air2.onnx" "$WORK/runs/trained/"
+step $T sensitivity --models "$WORK/runs/trained" --scenarios "$WORK/data/validation.tfrecord" \
+    --out "$WORK/runs/sensitivity.json"
+step $T calibrate --models "$WORK/runs/trained" --scenarios "$WORK/data/validation.tfrecord" \
+    --out "$WORK/runs/calibrated/air2.onnx"
+mkdir -p "$MODELS_OUT"
+cp "$WORK/runs/air/air.onnx" "$MODELS_OUT/air.onnx"
+cp "$WORK/runs/calibrated/air2.onnx" "$MODELS_OUT/air2.onnx"
+log "$MODELS_OUT/air.onnx $(stat -c %s "$MODELS_OUT/air.onnx") bytes, $MODELS_OUT/air2.onnx $(stat -c %s "$MODELS_OUT/air2.onnx") bytes"

@@ -32,6 +32,17 @@ struct Cli {
     command: Command,
 }
 
+/// The models and scenes of `eval`, `calibrate` and `sensitivity`.
+#[derive(clap::Args)]
+struct ModelsOnScenes {
+    /// Folder with one AIR model and one or more AIR² models (*.onnx).
+    #[arg(long)]
+    models: PathBuf,
+    /// TFRecord of WOMD `Scenario`s (each one's objects_of_interest pair).
+    #[arg(long)]
+    scenarios: PathBuf,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Print one JSON line per scenario of a TFRecord file: its id, counts,
@@ -102,12 +113,8 @@ enum Command {
     /// pipeline; writes OUT/<method>.predictions.json, metrics.json and
     /// metrics.md.
     Eval {
-        /// Folder with one AIR model and one or more AIR² models (*.onnx).
-        #[arg(long)]
-        models: PathBuf,
-        /// TFRecord of WOMD `Scenario`s.
-        #[arg(long)]
-        scenarios: PathBuf,
+        #[command(flatten)]
+        input: ModelsOnScenes,
         #[arg(long)]
         out: PathBuf,
         /// Requests in flight at once (default: 2 per core).
@@ -117,14 +124,11 @@ enum Command {
     /// Fit an AIR² model's joint decoding (softmax temperature, collision
     /// penalty) on validation scenes by mAP, through the server's pipeline;
     /// writes a copy of the model carrying the best, and prints the grid.
+    /// The first AIR² model of --models by file name is calibrated; the
+    /// scenarios are validation scenes, never the test scenes.
     Calibrate {
-        /// Folder with one AIR model and the AIR² model (*.onnx; the first
-        /// AIR² by file name is calibrated).
-        #[arg(long)]
-        models: PathBuf,
-        /// Validation scenarios (TFRecord), never the test scenes.
-        #[arg(long)]
-        scenarios: PathBuf,
+        #[command(flatten)]
+        input: ModelsOnScenes,
         /// The calibrated AIR² model to write (.onnx).
         #[arg(long)]
         out: PathBuf,
@@ -144,12 +148,8 @@ enum Command {
     /// on validation scenes and print the loss weights w_cls / w_reg that
     /// the mAP gains suggest.
     Sensitivity {
-        /// Folder with one AIR model and the AIR² model (*.onnx).
-        #[arg(long)]
-        models: PathBuf,
-        /// Validation scenarios (TFRecord).
-        #[arg(long)]
-        scenarios: PathBuf,
+        #[command(flatten)]
+        input: ModelsOnScenes,
         /// How far each blend moves towards the ground truth.
         #[arg(long, default_value_t = 0.1)]
         alpha: f64,
@@ -231,24 +231,29 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Export { run, out } => train::export_run(&run, &out),
-        Command::Eval { models, scenarios, out, concurrency } => eval::run(&eval::EvalArgs {
+        Command::Eval { input: ModelsOnScenes { models, scenarios }, out, concurrency } => eval::run(&eval::EvalArgs {
             models,
             scenarios,
             out,
             concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
         }),
-        Command::Calibrate { models, scenarios, out, temperatures, penalties, version, concurrency } => {
-            calibrate::run(&calibrate::CalibrateArgs {
-                models,
-                scenarios,
-                out,
-                temperatures,
-                penalties,
-                version,
-                concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
-            })
-        }
-        Command::Sensitivity { models, scenarios, alpha, out } => {
+        Command::Calibrate {
+            input: ModelsOnScenes { models, scenarios },
+            out,
+            temperatures,
+            penalties,
+            version,
+            concurrency,
+        } => calibrate::run(&calibrate::CalibrateArgs {
+            models,
+            scenarios,
+            out,
+            temperatures,
+            penalties,
+            version,
+            concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
+        }),
+        Command::Sensitivity { input: ModelsOnScenes { models, scenarios }, alpha, out } => {
             sensitivity::run(&sensitivity::SensitivityArgs { models, scenarios, alpha, out })
         }
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),

@@ -128,37 +128,37 @@ impl Grid {
         g
     }
 
+    /// Per agent with a valid last step: where the top cell's future and
+    /// the truth are at that step (world), and the agent's index.
+    fn last_points(&self) -> Vec<(usize, [f64; 2], [f64; 2])> {
+        let top = self.cells.iter().copied().fold((f64::NEG_INFINITY, 0, 0), |b, c| if c.0 > b.0 { c } else { b });
+        let anchors = [top.1, top.2];
+        (0..2)
+            .filter_map(|k| {
+                let last = (0..FUTURE_STEPS).rev().find(|&t| self.valid[k][t])?;
+                Some((k, self.trajectories[k][anchors[k]][last], self.truth[k][last]))
+            })
+            .collect()
+    }
+
+    /// Per agent: (top cell's manoeuvre, the truth's), at the last valid step.
+    fn manoeuvres(&self) -> Vec<(usize, usize)> {
+        self.last_points()
+            .into_iter()
+            .map(|(k, p, t)| (manoeuvre(&self.frames[k], p), manoeuvre(&self.frames[k], t)))
+            .collect()
+    }
+
+    /// Per agent: (distance the top cell's future has travelled from now,
+    /// distance the truth has), at the last valid step.
+    fn travel(&self) -> Vec<(f64, f64)> {
+        let d = |k: usize, p: [f64; 2]| (p[0] - self.origin[k][0]).hypot(p[1] - self.origin[k][1]);
+        self.last_points().into_iter().map(|(k, p, t)| (d(k, p), d(k, t))).collect()
+    }
+
     /// Diagnostics of the grid: rank of the true cell (0 = top), its
     /// probability, the top probability, the entropy (nats), and the mean
     /// distance (m) of the assigned modes from the ground truth.
-    /// Per agent with a valid last step: (top cell's manoeuvre, the truth's).
-    fn manoeuvres(&self) -> Vec<(usize, usize)> {
-        let top = self.cells.iter().copied().fold((f64::NEG_INFINITY, 0, 0), |b, c| if c.0 > b.0 { c } else { b });
-        let anchors = [top.1, top.2];
-        (0..2)
-            .filter_map(|k| {
-                let last = (0..FUTURE_STEPS).rev().find(|&t| self.valid[k][t])?;
-                let f = &self.frames[k];
-                Some((manoeuvre(f, self.trajectories[k][anchors[k]][last]), manoeuvre(f, self.truth[k][last])))
-            })
-            .collect()
-    }
-
-    /// Per agent with a valid last step: (distance the top cell's future
-    /// travels from now, distance the truth travels), at the last valid step.
-    fn travel(&self) -> Vec<(f64, f64)> {
-        let top = self.cells.iter().copied().fold((f64::NEG_INFINITY, 0, 0), |b, c| if c.0 > b.0 { c } else { b });
-        let anchors = [top.1, top.2];
-        (0..2)
-            .filter_map(|k| {
-                let last = (0..FUTURE_STEPS).rev().find(|&t| self.valid[k][t])?;
-                let o = self.origin[k];
-                let d = |p: [f64; 2]| (p[0] - o[0]).hypot(p[1] - o[1]);
-                Some((d(self.trajectories[k][anchors[k]][last]), d(self.truth[k][last])))
-            })
-            .collect()
-    }
-
     fn diagnostics(&self) -> [f64; 5] {
         let p_true = self.p(self.star[0], self.star[1]);
         let rank = self.cells.iter().filter(|c| c.0 > p_true).count() as f64;
