@@ -8,7 +8,11 @@
 //! - `ort/air2_batch_{4,8,16}`: the AIR² call on 2, 4, 8 pairs at once, for
 //!   the per-image cost of batching;
 //! - `library/joint_predict`: `JointModel::predict` (rasters, both calls,
-//!   decoding) without gRPC.
+//!   decoding) without gRPC;
+//! - `decode/plain`, `decode/collision_penalty_{0.5,0}`: `JointSpec::decode`
+//!   of the AIR² outputs into 6 modes with the plain softmax and with the
+//!   collision test of a calibrated model (0 demotes every colliding pair,
+//!   the most checks).
 //!
 //! cargo bench --bench inference
 
@@ -28,7 +32,7 @@ fn bench(c: &mut Criterion) {
     let (air_meta, mut air) = load_backend(DEFAULT_AIR, air2::contract::ModelKind::Air, &opts).unwrap();
     let (joint_meta, mut joint) = load_backend(DEFAULT_AIR2, air2::contract::ModelKind::Air2, &opts).unwrap();
     let air_spec = AirSpec::new(air_meta).unwrap();
-    let joint_spec = JointSpec::new(joint_meta).unwrap();
+    let joint_spec = JointSpec::new(joint_meta.clone()).unwrap();
     let (air_rows, bases) = air_spec.rows(&scene, &pair).unwrap();
     let m = air_spec.decode(&scene, &pair, &air.run(&air_rows).unwrap());
     let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
@@ -43,6 +47,16 @@ fn bench(c: &mut Criterion) {
             rows.extend(&joint_rows);
         }
         g.bench_function(format!("air2_batch_{}", 2 * pairs), |b| b.iter(|| joint.run(&rows).unwrap()));
+    }
+    g.finish();
+
+    let out = joint.run(&joint_rows).unwrap();
+    let mut g = c.benchmark_group("decode");
+    for (name, penalty) in [("plain", 1.0), ("collision_penalty_0.5", 0.5), ("collision_penalty_0", 0.0)] {
+        let mut meta = joint_meta.clone();
+        meta.decoding = air2::contract::Decoding { temperature: 1.0, collision_penalty: penalty };
+        let spec = JointSpec::new(meta).unwrap();
+        g.bench_function(name, |b| b.iter(|| spec.decode(&scene, pair, std::slice::from_ref(&out), 6)));
     }
     g.finish();
 
