@@ -161,7 +161,7 @@ fn rank_with_penalty(
     penalty: f32,
     mut collides: impl FnMut(usize, usize) -> bool,
 ) -> Vec<(f32, usize, usize)> {
-    if penalty >= 1.0 {
+    if penalty >= 1.0 || num_modes == 0 {
         return cells.iter().take(num_modes).copied().collect();
     }
     let mut ranked: Vec<(f32, usize, usize)> = Vec::new();
@@ -536,6 +536,7 @@ mod tests {
         });
         assert_eq!(r, [(0.3, 0, 1), (0.2, 1, 0)]);
         assert_eq!(checked, [(0, 0), (0, 1), (1, 0)], "(1, 1) at 0.1 cannot enter the top 2");
+        assert!(rank_with_penalty(&cells, 0, 0.5, |_, _| true).is_empty());
         // Every pair collides: the order is kept, scaled.
         let all = rank_with_penalty(&cells, 4, 0.1, |_, _| true);
         assert_eq!(all.iter().map(|c| (c.1, c.2)).collect::<Vec<_>>(), [(0, 0), (0, 1), (1, 0), (1, 1)]);

@@ -77,7 +77,7 @@ impl Default for ServerConfig {
             max_queued_requests: 64,
             max_queue_wait_ms: 0,
             queue_target_ms: 5,
-            queue_standing_ms: 100,
+            queue_standing_ms: 250,
             raster_workers: 0,
             max_motion_agents: 64,
             drain_timeout_s: 20.0,

@@ -41,8 +41,29 @@ pub fn handle() -> &'static PrometheusHandle {
         // application's); ours then still renders, just empty.
         let _ = metrics::set_global_recorder(recorder);
         describe();
+        spawn_upkeep(handle.clone());
         handle
     })
+}
+
+/// How often histogram samples are folded into their buckets.
+const UPKEEP_EVERY: Duration = Duration::from_secs(5);
+
+/// Histograms keep every raw sample until a render or an upkeep folds them
+/// into the buckets, so a server nobody scrapes grew by ~100 bytes per
+/// request (the 10-minute soak's RSS rose linearly, 5.7%). The exporter's
+/// `install()` runs this upkeep on its own thread; `build_recorder()`, which
+/// we use to serve `/metrics` ourselves, does not, so we do.
+fn spawn_upkeep(handle: PrometheusHandle) {
+    let spawned = std::thread::Builder::new().name("air2-metrics-upkeep".into()).spawn(move || {
+        loop {
+            std::thread::sleep(UPKEEP_EVERY);
+            handle.run_upkeep();
+        }
+    });
+    if let Err(e) = spawned {
+        tracing::warn!(error = %e, "no metrics upkeep thread: histogram memory grows until /metrics is scraped");
+    }
 }
 
 fn describe() {
