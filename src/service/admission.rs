@@ -156,16 +156,13 @@ mod tests {
         assert!(waited >= 10 * MS && waited < 200 * MS, "{waited:?}");
     }
 
-    #[tokio::test]
-    async fn a_standing_queue_sheds_waiters_at_the_target() {
-        // Three waiters for a pipeline of two, whose slots free in 100 ms:
-        // once the queue has stood 20 ms one is shed, the two that fit keep
-        // waiting.
-        let q = Arc::new(QueueWait::new(Some(5 * MS), None, 2, 20 * MS));
+    /// Three waiters at once, each for a slot that frees after `slot`; how
+    /// long each shed one had waited.
+    async fn three_waiters(q: &Arc<QueueWait>, slot: Duration) -> Vec<Duration> {
         let tasks: Vec<_> = (0..3)
             .map(|_| {
                 let q = q.clone();
-                tokio::spawn(async move { q.wait(tokio::time::sleep(100 * MS)).await })
+                tokio::spawn(async move { q.wait(tokio::time::sleep(slot)).await })
             })
             .collect();
         let mut shed = Vec::new();
@@ -174,6 +171,16 @@ mod tests {
                 shed.push(waited);
             }
         }
+        shed
+    }
+
+    #[tokio::test]
+    async fn a_standing_queue_sheds_waiters_at_the_target() {
+        // Three waiters for a pipeline of two, whose slots free in 100 ms:
+        // once the queue has stood 20 ms one is shed, the two that fit keep
+        // waiting.
+        let q = Arc::new(QueueWait::new(Some(5 * MS), None, 2, 20 * MS));
+        let shed = three_waiters(&q, 100 * MS).await;
         assert_eq!(shed.len(), 1, "{shed:?}");
         assert!(shed[0] >= 20 * MS && shed[0] < 90 * MS, "{shed:?}");
         assert_eq!(q.waiting.load(Ordering::SeqCst), 0, "waiters are uncounted when they leave");
@@ -184,15 +191,8 @@ mod tests {
         // The same three waiters, but the pipeline frees in 30 ms, before
         // the queue has stood the 60 ms that mean overload.
         let q = Arc::new(QueueWait::new(Some(5 * MS), None, 2, 60 * MS));
-        let tasks: Vec<_> = (0..3)
-            .map(|_| {
-                let q = q.clone();
-                tokio::spawn(async move { q.wait(tokio::time::sleep(30 * MS)).await })
-            })
-            .collect();
-        for t in tasks {
-            assert!(t.await.unwrap().is_ok(), "a 30 ms stall is no overload");
-        }
+        let shed = three_waiters(&q, 30 * MS).await;
+        assert!(shed.is_empty(), "a 30 ms stall is no overload: {shed:?}");
     }
 
     #[test]
