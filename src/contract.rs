@@ -183,8 +183,6 @@ impl ModelMetadata {
         Ok(m)
     }
 
-    /// Reads and checks the contract of an ONNX model file without opening
-    /// an ONNX Runtime session (for tools and fuzz targets that never run it).
     /// `bytes` (an ONNX model) with this metadata in place of its own:
     /// the weights and graph are untouched (a calibrated copy of a model).
     pub fn write_into_onnx(&self, bytes: &[u8]) -> Result<Vec<u8>, ContractError> {
@@ -200,6 +198,8 @@ impl ModelMetadata {
         Ok(model.encode_to_vec())
     }
 
+    /// Reads and checks the contract of an ONNX model file without opening
+    /// an ONNX Runtime session (for tools and fuzz targets that never run it).
     pub fn from_onnx(bytes: &[u8]) -> Result<Self, ContractError> {
         use prost::Message;
         let model = crate::proto::onnx::ModelProto::decode(bytes).map_err(|e| ContractError::NotOnnx(e.to_string()))?;

@@ -346,11 +346,10 @@ impl JointSpec {
         let frames = pair.map(|a| AgentFrame::new(&scene.current_state(a)));
         let m = outs.len() as f32;
         // Mean over models of each anchor's agent-frame trajectory, in world
-        // coordinates, computed once per anchor.
-        let mut cache: [Vec<Option<Vec<[f64; 2]>>>; 2] = [vec![None; counts[0]], vec![None; counts[1]]];
-        let mut mean_traj = |row: usize, anchor: usize| -> Vec<[f64; 2]> {
-            cache[row][anchor]
-                .get_or_insert_with(|| {
+        // coordinates: every one is needed (the marginals list them all).
+        let trajectories: [Vec<Vec<[f64; 2]>>; 2] = std::array::from_fn(|row| {
+            (0..counts[row])
+                .map(|anchor| {
                     let mut acc = vec![0f32; FUTURE_STEPS * 2];
                     for o in outs {
                         for (s, v) in acc.iter_mut().zip(o.row_trajectory(row, anchor)) {
@@ -359,8 +358,8 @@ impl JointSpec {
                     }
                     world_trajectory(&frames[row], &acc)
                 })
-                .clone()
-        };
+                .collect()
+        });
         let mut cells = vec![(0f32, 0usize, 0usize); counts[0] * counts[1]];
         for o in outs {
             for (acc, c) in cells.iter_mut().zip(joint_probabilities(
@@ -380,18 +379,18 @@ impl JointSpec {
             (f64::from(s.length), f64::from(s.width))
         });
         let ranked = rank_with_penalty(&cells, num_modes, decoding.collision_penalty, |i, j| {
-            let (a, b) = (mean_traj(0, i), mean_traj(1, j));
-            crate::motion_metrics::paths_overlap(&a, sizes[0], &b, sizes[1], collision_steps())
+            let (a, b) = (&trajectories[0][i], &trajectories[1][j]);
+            crate::motion_metrics::paths_overlap(a, sizes[0], b, sizes[1], collision_steps())
         });
         let modes = ranked
             .iter()
             .map(|&(p, i, j)| JointMode {
                 confidence: p,
                 anchors: [i, j],
-                trajectories: [mean_traj(0, i), mean_traj(1, j)],
+                trajectories: [trajectories[0][i].clone(), trajectories[1][j].clone()],
             })
             .collect();
-        let mut marginal = |row: usize| {
+        let marginal = |row: usize| {
             let mut p = vec![0f32; counts[row]];
             for o in outs {
                 for (acc, v) in p.iter_mut().zip(softmax(&o.row_logits(row)[..counts[row]])) {
@@ -403,7 +402,7 @@ impl JointSpec {
             Marginal {
                 probabilities: ranked.iter().map(|r| r.1).collect(),
                 anchors: ranked.iter().map(|r| r.0).collect(),
-                trajectories: ranked.iter().map(|r| mean_traj(row, r.0)).collect(),
+                trajectories: ranked.iter().map(|r| trajectories[row][r.0].clone()).collect(),
             }
         };
         JointPrediction { modes, marginals: [marginal(0), marginal(1)] }

@@ -193,7 +193,7 @@ pub(crate) fn models(dir: &Path) -> anyhow::Result<(ModelSource, Vec<(ModelSourc
     Ok((air.remove(0), joint))
 }
 
-pub(crate) fn table(reports: &BTreeMap<String, MetricsReport>, order: &[String]) -> String {
+fn table(reports: &BTreeMap<String, MetricsReport>, order: &[String]) -> String {
     let mut md = String::from(
         "| method | mAP | soft mAP | minADE (m) | minFDE (m) | miss rate | overlap rate |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );

@@ -52,8 +52,7 @@ struct Grid {
     /// Mean distance (m) of the ground truth from its nearest anchor, over
     /// the valid steps of both agents: how well the anchors cover it.
     anchor_ade: f64,
-    /// Each agent's position now (world) and frame.
-    origin: [[f64; 2]; 2],
+    /// Each agent's frame (its origin is where the agent is now).
     frames: [AgentFrame; 2],
 }
 
@@ -152,7 +151,10 @@ impl Grid {
     /// Per agent: (distance the top cell's future has travelled from now,
     /// distance the truth has), at the last valid step.
     fn travel(&self) -> Vec<(f64, f64)> {
-        let d = |k: usize, p: [f64; 2]| (p[0] - self.origin[k][0]).hypot(p[1] - self.origin[k][1]);
+        let d = |k: usize, p: [f64; 2]| {
+            let [x, y] = self.frames[k].to_agent(p[0], p[1]);
+            f64::from(x.hypot(y))
+        };
         self.last_points().into_iter().map(|(k, p, t)| (d(k, p), d(k, t))).collect()
     }
 
@@ -257,10 +259,6 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
             valid,
             star,
             anchor_ade: anchor_sum / anchor_n.max(1) as f64,
-            origin: c.pair.map(|a| {
-                let now = s.current_state(a);
-                [now.x, now.y]
-            }),
             frames: c.pair.map(|a| AgentFrame::new(&s.current_state(a))),
         });
         scenes.push(s.clone());
