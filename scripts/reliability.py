@@ -17,6 +17,13 @@ Starts the release binary on loopback ports, then:
    --warmup-seconds. (On these shared VMs one 20 s window measured anything
    from 128 to 163 req/s; 70% of a lucky window is 90% of an ordinary one.)
 
+The overload and soak reports carry the load tester's per-second timeline,
+and every second the script also records the machine's CPU use from
+/proc/stat (busy, and *steal*: time the hypervisor gave our vCPUs to
+someone else) and the server's own CPU time, so that a second in which the
+server shed can be lined up with what the machine was doing then (the
+summary lists them).
+
 Writes every load-test report and the RSS series to --out (JSON) and prints a
 summary table; exits non-zero when a goal is missed. Needs
 `cargo build --release` first. Standard library only.
@@ -55,6 +62,97 @@ def rss_mb(pid):
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     raise RuntimeError("no VmRSS")
+
+
+def cpu_ticks():
+    """(busy, steal, total) jiffies of the whole machine, from /proc/stat."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    idle = v[3] + v[4]  # idle + iowait
+    total = sum(v[:8])  # guest time is already inside user
+    return total - idle, v[7], total
+
+
+def proc_ticks(pid):
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+class CpuSampler:
+    """Per-second CPU use of the machine and of the server while a load runs:
+    a list of {unix_s, busy_pct, steal_pct, server_pct}: the second that
+    began at unix_s, in percent of one core summed over cores (2 cores busy =
+    200)."""
+
+    def __init__(self, pid):
+        self.pid, self.samples, self.done = pid, [], threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self):
+        hz = os.sysconf("SC_CLK_TCK")
+        start = time.monotonic()
+        last = (cpu_ticks(), proc_ticks(self.pid), start)
+        while not self.done.wait(1.0 - (time.monotonic() - start) % 1.0):
+            now = time.monotonic()
+            machine, server = cpu_ticks(), proc_ticks(self.pid)
+            (m0, s0, t0) = last
+            span = (now - t0) * hz
+            self.samples.append(
+                {
+                    "unix_s": round(time.time() - (now - t0), 3),
+                    "busy_pct": round(100 * (machine[0] - m0[0]) / span, 1),
+                    "steal_pct": round(100 * (machine[1] - m0[1]) / span, 1),
+                    "server_pct": round(100 * (server - s0) / span, 1),
+                }
+            )
+            last = (machine, server, now)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.done.set()
+        self.thread.join()
+
+
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if xs else float("nan")
+
+
+def shed_seconds(report, cpu):
+    """The seconds of a run in which requests failed, with the run's own
+    figures and the machine's CPU use in that second, next to the run's
+    medians: what a reader needs to tell a slower machine from a rule that
+    fired too early."""
+    timeline = report.get("timeline") or []
+    rows = []
+    for s in timeline:
+        errors = sum(s["errors_by_code"].values())
+        if errors:
+            # The CPU second that overlaps this second of the run the most.
+            mid = report["started_unix_s"] + s["t_s"] + 0.5
+            c = min(cpu, key=lambda c: abs(c["unix_s"] + 0.5 - mid), default={})
+            rows.append({**s, "errors": errors, **{k: c.get(k) for k in ("busy_pct", "steal_pct", "server_pct")}})
+    medians = {
+        "ok_per_s": median([s["ok"] for s in timeline]),
+        "p99_ms": median([s["p99_ms"] for s in timeline if s["p99_ms"] is not None]),
+        **{k: median([c[k] for c in cpu]) for k in ("busy_pct", "steal_pct", "server_pct")},
+    }
+    return rows, medians
+
+
+def print_shed_seconds(name, rows, medians):
+    print(f"{name}: errors in {len(rows)} seconds; medians over the run: {json.dumps(medians)}")
+    for r in rows[:40]:
+        print(
+            f"  t={r['t_s']:>4} s  ok {r['ok']:>4}  errors {r['errors']:>4}  p99 {r['p99_ms'] or float('nan'):6.1f} ms  "
+            f"machine busy {r['busy_pct']}%  steal {r['steal_pct']}%  server {r['server_pct']}%"
+        )
+    if len(rows) > 40:
+        print(f"  ... {len(rows) - 40} more in the report")
 
 
 def loadtest(addr, scenarios, *args):
@@ -118,8 +216,10 @@ def main():
         print(f"unloaded ({0.1 * capacity:.1f} req/s): p99 {p99_unloaded:.1f} ms", flush=True)
 
         rate = round(args.overload_factor * capacity, 1)
-        over = lt("--rate", rate, "--duration", args.overload_seconds, "--recovery-probe")
+        with CpuSampler(server.pid) as cpu:
+            over = lt("--rate", rate, "--duration", args.overload_seconds, "--recovery-probe", "--timeline")
         results["overload"] = over
+        results["overload_cpu"] = cpu.samples
         codes = over["errors_by_code"]
         shed = codes.get("RESOURCE_EXHAUSTED", 0)
         other = {k: v for k, v in codes.items() if k != "RESOURCE_EXHAUSTED"}
@@ -153,12 +253,16 @@ def main():
 
             sampler = threading.Thread(target=sample)
             sampler.start()
-            soak = lt("--rate", soak_rate, "--duration", args.soak_seconds)
+            with CpuSampler(server.pid) as cpu:
+                soak = lt("--rate", soak_rate, "--duration", args.soak_seconds, "--timeline")
             done.set()
             sampler.join()
             samples.append((round(args.soak_seconds, 1), round(rss_mb(server.pid), 1)))
             results["soak"] = soak
             results["soak_rss_mb"] = samples
+            results["soak_cpu"] = cpu.samples
+            rows, medians = shed_seconds(soak, cpu.samples)
+            results["soak_error_seconds"] = {"seconds": rows, "medians": medians}
             warm = next((r for t, r in samples if t >= args.warmup_seconds), samples[0][1])
             end = samples[-1][1]
             growth = (end - warm) / warm
@@ -171,6 +275,7 @@ def main():
                 f"max {max(r for _, r in samples):.1f} MiB",
                 flush=True,
             )
+            print_shed_seconds("soak", rows, medians)
         goals["server still running at the end"] = server.poll() is None
     finally:
         if server.poll() is None:

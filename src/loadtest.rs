@@ -17,6 +17,11 @@
 //!   returns a [`Report`]: printable as a table ([`std::fmt::Display`]) or as
 //!   one JSON object ([`Report::to_json`], fields documented on [`Report`]).
 //!
+//! With [`RunConfig::timeline`] the report also has one [`Second`] per
+//! second of the run (outcomes and latencies of the requests answered in
+//! it), to tell a server that slowed for a moment from one that shed
+//! steadily, and to line either up with what else the machine did.
+//!
 //! Two load models, because they answer different questions:
 //!
 //! - [`Load::Concurrency`]: N workers in a closed loop, each sending its
@@ -232,6 +237,8 @@ pub struct RunConfig {
     /// time until one succeeds and report how long that took
     /// ([`Report::recovery_ms`]). Probes are not counted in the tallies.
     pub recovery_probe: bool,
+    /// Keep per-second figures ([`Report::timeline`]).
+    pub timeline: bool,
 }
 
 /// Probing for recovery gives up after this long.
@@ -239,7 +246,7 @@ const RECOVERY_LIMIT: Duration = Duration::from_secs(30);
 
 impl RunConfig {
     pub fn new(load: Load, stop: Stop) -> Self {
-        Self { load, stop, timeout: None, max_in_flight: 10_000, recovery_probe: false }
+        Self { load, stop, timeout: None, max_in_flight: 10_000, recovery_probe: false, timeline: false }
     }
 
     fn check(&self) -> Result<(), LoadTestError> {
@@ -321,6 +328,21 @@ pub struct LatencySummary {
     pub max: f64,
 }
 
+/// One second of a run: the requests *answered* in
+/// `[t_s, t_s + 1)` seconds after the run's start.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Second {
+    pub t_s: u64,
+    pub ok: u64,
+    /// Failed requests by canonical gRPC code name.
+    pub errors_by_code: BTreeMap<&'static str, u64>,
+    /// Latency of the successful ones (as in [`Report::latency_ms`]);
+    /// `None` when none succeeded in this second.
+    pub p50_ms: Option<f64>,
+    pub p99_ms: Option<f64>,
+    pub max_ms: Option<f64>,
+}
+
 /// What a run measured. [`Report::to_json`] writes these fields as one JSON
 /// object (`null` where not applicable):
 ///
@@ -335,6 +357,8 @@ pub struct LatencySummary {
 ///   code names; client-side failures appear as the code tonic reports
 ///   (e.g. `UNAVAILABLE` for a dropped connection, `DEADLINE_EXCEEDED` for
 ///   the timeout);
+/// - `started_unix_s`: when the run started, seconds since the Unix epoch
+///   (to line the run up with other records of the same machine);
 /// - `elapsed_s`: from the first request's start to the last answer;
 /// - `throughput_rps`: `ok / elapsed_s`;
 /// - `latency_ms`: `{min, mean, p50, p90, p99, max}` over the successful
@@ -343,7 +367,10 @@ pub struct LatencySummary {
 /// - `recovery_ms`: with the recovery probe, the time from the end of the
 ///   load (the configured duration) to the first successful answer of
 ///   requests sent one at a time from then on; `null` without the probe or
-///   when none succeeded within 30 s.
+///   when none succeeded within 30 s;
+/// - `timeline`: with [`RunConfig::timeline`], one object per second of the
+///   run, `{t_s, ok, errors_by_code, p50_ms, p99_ms, max_ms}` (see
+///   [`Second`]); `null` otherwise.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Report {
     pub method: Method,
@@ -358,10 +385,12 @@ pub struct Report {
     pub ok: u64,
     pub errors: u64,
     pub errors_by_code: BTreeMap<String, u64>,
+    pub started_unix_s: f64,
     pub elapsed_s: f64,
     pub throughput_rps: f64,
     pub latency_ms: Option<LatencySummary>,
     pub recovery_ms: Option<f64>,
+    pub timeline: Option<Vec<Second>>,
     /// The successful requests' latencies in microseconds, for other
     /// quantiles.
     #[serde(skip)]
@@ -414,6 +443,28 @@ impl fmt::Display for Report {
         }
         if let Some(r) = self.recovery_ms {
             writeln!(f, "{:<14} first success {r:.1} ms after the load ended", "recovery")?;
+        }
+        if let Some(timeline) = &self.timeline {
+            writeln!(
+                f,
+                "{:>6} {:>7} {:>7} {:>9} {:>9} {:>9}  errors",
+                "second", "ok", "errors", "p50 ms", "p99 ms", "max ms"
+            )?;
+            let ms = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.1}"));
+            for s in timeline {
+                let errors: u64 = s.errors_by_code.values().sum();
+                let codes = s.errors_by_code.iter().map(|(c, n)| format!("{c} {n}")).collect::<Vec<_>>().join(", ");
+                writeln!(
+                    f,
+                    "{:>6} {:>7} {:>7} {:>9} {:>9} {:>9}  {codes}",
+                    s.t_s,
+                    s.ok,
+                    errors,
+                    ms(s.p50_ms),
+                    ms(s.p99_ms),
+                    ms(s.max_ms)
+                )?;
+            }
         }
         Ok(())
     }
@@ -478,24 +529,71 @@ struct Tally {
     latency_us: Histogram<u64>,
     ok: u64,
     errors: BTreeMap<&'static str, u64>,
+    /// With a timeline: per second of completion, the successful latencies
+    /// (µs) and the errors. Raw values, not a histogram per second: a run
+    /// answers at most some thousands of requests a second, and a 10-minute
+    /// soak keeps well under a megabyte.
+    seconds: Option<Vec<(Vec<u32>, BTreeMap<&'static str, u64>)>>,
 }
 
 impl Tally {
-    fn new() -> Self {
+    fn new(timeline: bool) -> Self {
         // 1 µs to 1 h at 3 significant digits: any latency a run can see.
         let latency_us = Histogram::new_with_bounds(1, 3_600_000_000, 3).expect("valid histogram bounds");
-        Self { latency_us, ok: 0, errors: BTreeMap::new() }
+        Self { latency_us, ok: 0, errors: BTreeMap::new(), seconds: timeline.then(Vec::new) }
     }
 
-    fn record(&mut self, outcome: Result<(), Code>, latency: Duration) {
+    /// `at`: when the answer came, from the run's start.
+    fn record(&mut self, outcome: Result<(), Code>, latency: Duration, at: Duration) {
+        let us = u64::try_from(latency.as_micros()).unwrap_or(u64::MAX).max(1);
+        let second = self.seconds.as_mut().map(|seconds| {
+            let t = at.as_secs() as usize;
+            if seconds.len() <= t {
+                seconds.resize_with(t + 1, Default::default);
+            }
+            &mut seconds[t]
+        });
         match outcome {
             Ok(()) => {
                 self.ok += 1;
-                let us = u64::try_from(latency.as_micros()).unwrap_or(u64::MAX).max(1);
                 self.latency_us.saturating_record(us);
+                if let Some((latencies, _)) = second {
+                    latencies.push(u32::try_from(us).unwrap_or(u32::MAX));
+                }
             }
-            Err(code) => *self.errors.entry(code_name(code)).or_default() += 1,
+            Err(code) => {
+                *self.errors.entry(code_name(code)).or_default() += 1;
+                if let Some((_, errors)) = second {
+                    *errors.entry(code_name(code)).or_default() += 1;
+                }
+            }
         }
+    }
+
+    fn timeline(&mut self) -> Option<Vec<Second>> {
+        let seconds = self.seconds.take()?;
+        Some(
+            seconds
+                .into_iter()
+                .enumerate()
+                .map(|(t, (mut latencies, errors_by_code))| {
+                    latencies.sort_unstable();
+                    // Nearest rank, as the HDR histogram's quantiles.
+                    let at = |q: f64| {
+                        let n = latencies.len();
+                        (n > 0).then(|| latencies[((q * n as f64).ceil() as usize).clamp(1, n) - 1] as f64 / 1000.0)
+                    };
+                    Second {
+                        t_s: t as u64,
+                        ok: latencies.len() as u64,
+                        errors_by_code,
+                        p50_ms: at(0.50),
+                        p99_ms: at(0.99),
+                        max_ms: latencies.last().map(|&us| us as f64 / 1000.0),
+                    }
+                })
+                .collect(),
+        )
     }
 }
 
@@ -506,6 +604,7 @@ struct Sender {
     requests: Arc<[Bytes]>,
     timeout: Option<Duration>,
     tally: Mutex<Tally>,
+    start: Instant,
 }
 
 impl Sender {
@@ -518,8 +617,9 @@ impl Sender {
             Some(t) => tokio::time::timeout(t, call).await.unwrap_or(Err(Code::DeadlineExceeded)),
             None => call.await,
         };
-        let latency = since.elapsed();
-        self.tally.lock().expect("no panic while holding the tally").record(outcome, latency);
+        let now = Instant::now();
+        let (latency, at) = (now - since, now - self.start);
+        self.tally.lock().expect("no panic while holding the tally").record(outcome, latency, at);
     }
 }
 
@@ -545,14 +645,17 @@ async fn call(mut grpc: tonic::client::Grpc<Channel>, method: Method, body: Byte
 /// client not to be the bottleneck).
 pub async fn run(channel: Channel, workload: &Workload, config: &RunConfig) -> Result<Report, LoadTestError> {
     config.check()?;
+    let start = Instant::now();
+    let started_unix_s =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
     let sender = Arc::new(Sender {
         grpc: tonic::client::Grpc::new(channel),
         method: workload.options.method,
         requests: workload.requests.clone(),
         timeout: config.timeout,
-        tally: Mutex::new(Tally::new()),
+        tally: Mutex::new(Tally::new(config.timeline)),
+        start,
     });
-    let start = Instant::now();
     let probe = match (config.recovery_probe, config.stop) {
         (true, Stop::Duration(d)) => {
             let sender = sender.clone();
@@ -629,7 +732,8 @@ pub async fn run(channel: Channel, workload: &Workload, config: &RunConfig) -> R
         None => None,
     };
 
-    let tally = std::mem::replace(&mut *sender.tally.lock().expect("no panic while holding the tally"), Tally::new());
+    let mut tally =
+        std::mem::replace(&mut *sender.tally.lock().expect("no panic while holding the tally"), Tally::new(false));
     let errors: u64 = tally.errors.values().sum();
     let h = &tally.latency_us;
     let ms = |us: u64| us as f64 / 1000.0;
@@ -662,10 +766,12 @@ pub async fn run(channel: Channel, workload: &Workload, config: &RunConfig) -> R
         ok: tally.ok,
         errors,
         errors_by_code: tally.errors.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+        started_unix_s,
         elapsed_s,
         throughput_rps: if elapsed_s > 0.0 { tally.ok as f64 / elapsed_s } else { 0.0 },
         latency_ms,
         recovery_ms,
+        timeline: tally.timeline(),
         latency_us: tally.latency_us,
     })
 }

@@ -161,6 +161,10 @@ struct LoadtestArgs {
     /// and report how long recovery took.
     #[arg(long, conflicts_with = "requests")]
     recovery_probe: bool,
+    /// Also report each second of the run (requests answered in it, errors
+    /// by code, latency p50/p99/max): the JSON's `timeline`, or a table.
+    #[arg(long)]
+    timeline: bool,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -228,6 +232,7 @@ fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
     let mut config = RunConfig::new(load, stop);
     config.timeout = args.timeout_ms.map(std::time::Duration::from_millis);
     config.recovery_probe = args.recovery_probe;
+    config.timeline = args.timeline;
     let options = RequestOptions {
         method: match args.method {
             LoadMethod::Interaction => Method::Interaction,

@@ -311,6 +311,40 @@ async fn the_recovery_probe_times_the_first_success_after_the_load() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_timeline_splits_the_run_by_second_of_answer() {
+    let fake = Fake::new(DELAY);
+    let addr = serve(fake.clone());
+    let w = workload(SceneForm::Snapshot, Method::Interaction);
+    let config =
+        RunConfig { timeline: true, ..RunConfig::new(Load::Rate(100.0), Stop::Duration(Duration::from_millis(2500))) };
+    let r = run(addr, &w, config).await;
+    assert_tally(&r, &fake);
+    let timeline = r.timeline.as_ref().expect("asked for");
+    // Answers come 20 ms after each start: seconds 0, 1 and the half of 2.
+    assert_eq!(timeline.iter().map(|s| s.t_s).collect::<Vec<_>>(), [0, 1, 2], "{r}");
+    assert_eq!(timeline.iter().map(|s| s.ok).sum::<u64>(), r.ok);
+    let shed: u64 = timeline.iter().map(|s| s.errors_by_code.get("RESOURCE_EXHAUSTED").copied().unwrap_or(0)).sum();
+    assert_eq!(shed, r.errors);
+    for s in &timeline[..2] {
+        let errors: u64 = s.errors_by_code.values().sum();
+        assert!((90..=110).contains(&(s.ok + errors)), "a full second at 100 req/s: {s:?}");
+        assert!((15..=25).contains(&errors), "every 5th call is shed: {s:?}");
+    }
+    for s in timeline {
+        let (p50, p99, max) = (s.p50_ms.unwrap(), s.p99_ms.unwrap(), s.max_ms.unwrap());
+        assert!(p50 >= DELAY.as_secs_f64() * 1000.0 * 0.99 && p50 <= p99 && p99 <= max, "{s:?}");
+        assert!(max <= r.latency_ms.unwrap().max, "{s:?}");
+    }
+    let table = r.to_string();
+    assert!(
+        table.contains("second") && table.lines().filter(|l| l.contains("RESOURCE_EXHAUSTED")).count() >= 3,
+        "{table}"
+    );
+    let plain = run(addr, &w, RunConfig::new(Load::Rate(100.0), Stop::Duration(Duration::from_millis(100)))).await;
+    assert!(plain.timeline.is_none() && !plain.to_string().contains("second"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn json_report_has_the_documented_fields() {
     let fake = Fake::new(DELAY);
     let addr = serve(fake.clone());
@@ -331,10 +365,12 @@ async fn json_report_has_the_documented_fields() {
         "ok",
         "errors",
         "errors_by_code",
+        "started_unix_s",
         "elapsed_s",
         "throughput_rps",
         "latency_ms",
         "recovery_ms",
+        "timeline",
     ];
     assert_eq!(keys, documented.into_iter().collect());
     assert_eq!(j["method"], "interaction");
@@ -346,6 +382,9 @@ async fn json_report_has_the_documented_fields() {
     assert_eq!(j["errors_by_code"]["RESOURCE_EXHAUSTED"], 2);
     assert_eq!(j["scenarios_used"].as_u64(), Some(w.len() as u64));
     assert!(j["elapsed_s"].as_f64().unwrap() > 0.0 && j["throughput_rps"].as_f64().unwrap() > 0.0);
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
+    let started = j["started_unix_s"].as_f64().unwrap();
+    assert!(started <= now && now - started < 60.0, "{started} vs now {now}");
     let lat = j["latency_ms"].as_object().unwrap();
     let lkeys: BTreeSet<&str> = lat.keys().map(String::as_str).collect();
     assert_eq!(lkeys, ["min", "mean", "p50", "p90", "p99", "max"].into_iter().collect());
@@ -444,11 +483,14 @@ async fn cli_prints_a_table_or_json() {
         v.extend(extra.iter().map(|s| s.to_string()));
         v
     };
-    let json_args = args(&["--concurrency", "2", "--requests", "10", "--json"]);
+    let json_args = args(&["--concurrency", "2", "--requests", "10", "--json", "--timeline"]);
     let o = tokio::task::spawn_blocking(move || air2(&json_args)).await.unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).expect("stdout is one JSON object");
     assert_eq!((j["requests"].as_u64(), j["ok"].as_u64()), (Some(10), Some(8)));
+    // Ten 20 ms calls two at a time: all answered in the first second.
+    assert_eq!(j["timeline"][0]["ok"], 8, "{j}");
+    assert_eq!(j["timeline"][0]["errors_by_code"]["RESOURCE_EXHAUSTED"], 2, "{j}");
 
     let table_args = args(&["--rate", "100", "--duration", "0.2", "--womd"]);
     let o = tokio::task::spawn_blocking(move || air2(&table_args)).await.unwrap();
