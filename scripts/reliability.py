@@ -79,11 +79,30 @@ def proc_ticks(pid):
     return int(fields[11]) + int(fields[12])  # utime + stime
 
 
+def tester_ticks(server_pid):
+    """CPU of this script's other children: the load tester."""
+    me = os.getpid()
+    pids = set()
+    for tid in os.listdir(f"/proc/{me}/task"):
+        try:
+            with open(f"/proc/{me}/task/{tid}/children") as f:
+                pids.update(int(p) for p in f.read().split())
+        except OSError:
+            pass
+    total = 0
+    for pid in pids - {server_pid}:
+        try:
+            total += proc_ticks(pid)
+        except OSError:  # it just exited
+            pass
+    return total
+
+
 class CpuSampler:
-    """Per-second CPU use of the machine and of the server while a load runs:
-    a list of {unix_s, busy_pct, steal_pct, server_pct}: the second that
-    began at unix_s, in percent of one core summed over cores (2 cores busy =
-    200)."""
+    """Per-second CPU use while a load runs: a list of {unix_s, busy_pct,
+    steal_pct, server_pct, tester_pct, other_pct}, the second that began at
+    unix_s, in percent of one core summed over cores (2 cores busy = 200).
+    other = busy - server - tester: anything else on the machine."""
 
     def __init__(self, pid):
         self.pid, self.samples, self.done = pid, [], threading.Event()
@@ -92,21 +111,26 @@ class CpuSampler:
     def run(self):
         hz = os.sysconf("SC_CLK_TCK")
         start = time.monotonic()
-        last = (cpu_ticks(), proc_ticks(self.pid), start)
+        last = (cpu_ticks(), proc_ticks(self.pid), None, start)
         while not self.done.wait(1.0 - (time.monotonic() - start) % 1.0):
             now = time.monotonic()
-            machine, server = cpu_ticks(), proc_ticks(self.pid)
-            (m0, s0, t0) = last
+            machine, server, tester = cpu_ticks(), proc_ticks(self.pid), tester_ticks(self.pid)
+            (m0, s0, l0, t0) = last
             span = (now - t0) * hz
-            self.samples.append(
-                {
-                    "unix_s": round(time.time() - (now - t0), 3),
-                    "busy_pct": round(100 * (machine[0] - m0[0]) / span, 1),
-                    "steal_pct": round(100 * (machine[1] - m0[1]) / span, 1),
-                    "server_pct": round(100 * (server - s0) / span, 1),
-                }
-            )
-            last = (machine, server, now)
+            pct = lambda ticks: round(100 * ticks / span, 1)  # noqa: E731
+            if l0 is not None and tester >= l0:  # the tester's first second, or it restarted: no figure
+                busy, server_pct, tester_pct = pct(machine[0] - m0[0]), pct(server - s0), pct(tester - l0)
+                self.samples.append(
+                    {
+                        "unix_s": round(time.time() - (now - t0), 3),
+                        "busy_pct": busy,
+                        "steal_pct": pct(machine[1] - m0[1]),
+                        "server_pct": server_pct,
+                        "tester_pct": tester_pct,
+                        "other_pct": round(max(0.0, busy - server_pct - tester_pct), 1),
+                    }
+                )
+            last = (machine, server, tester, now)
 
     def __enter__(self):
         self.thread.start()
@@ -122,6 +146,9 @@ def median(xs):
     return xs[len(xs) // 2] if xs else float("nan")
 
 
+CPU_KEYS = ("busy_pct", "steal_pct", "server_pct", "tester_pct", "other_pct")
+
+
 def shed_seconds(report, cpu):
     """The seconds of a run in which requests failed, with the run's own
     figures and the machine's CPU use in that second, next to the run's
@@ -135,11 +162,11 @@ def shed_seconds(report, cpu):
             # The CPU second that overlaps this second of the run the most.
             mid = report["started_unix_s"] + s["t_s"] + 0.5
             c = min(cpu, key=lambda c: abs(c["unix_s"] + 0.5 - mid), default={})
-            rows.append({**s, "errors": errors, **{k: c.get(k) for k in ("busy_pct", "steal_pct", "server_pct")}})
+            rows.append({**s, "errors": errors, **{k: c.get(k) for k in CPU_KEYS}})
     medians = {
         "ok_per_s": median([s["ok"] for s in timeline]),
         "p99_ms": median([s["p99_ms"] for s in timeline if s["p99_ms"] is not None]),
-        **{k: median([c[k] for c in cpu]) for k in ("busy_pct", "steal_pct", "server_pct")},
+        **{k: median([c[k] for c in cpu]) for k in CPU_KEYS},
     }
     return rows, medians
 
@@ -149,7 +176,8 @@ def print_shed_seconds(name, rows, medians):
     for r in rows[:40]:
         print(
             f"  t={r['t_s']:>4} s  ok {r['ok']:>4}  errors {r['errors']:>4}  p99 {r['p99_ms'] or float('nan'):6.1f} ms  "
-            f"machine busy {r['busy_pct']}%  steal {r['steal_pct']}%  server {r['server_pct']}%"
+            f"machine busy {r['busy_pct']}%  steal {r['steal_pct']}%  server {r['server_pct']}%  "
+            f"tester {r['tester_pct']}%  other {r['other_pct']}%"
         )
     if len(rows) > 40:
         print(f"  ... {len(rows) - 40} more in the report")
