@@ -65,12 +65,14 @@ def rss_mb(pid):
 
 
 def cpu_ticks():
-    """(busy, steal, total) jiffies of the whole machine, from /proc/stat."""
+    """(busy, steal, total) jiffies of the whole machine, from /proc/stat.
+    busy is what ran here (user, nice, system, irq, softirq); steal is time
+    the hypervisor ran something else on our vCPUs."""
     with open("/proc/stat") as f:
         v = [int(x) for x in f.readline().split()[1:]]
-    idle = v[3] + v[4]  # idle + iowait
+    idle, steal = v[3] + v[4], v[7]  # idle + iowait; steal
     total = sum(v[:8])  # guest time is already inside user
-    return total - idle, v[7], total
+    return total - idle - steal, steal, total
 
 
 def proc_ticks(pid):
@@ -171,6 +173,36 @@ def shed_seconds(report, cpu):
     return rows, medians
 
 
+STEAL_HIGH = 20.0  # percent of one core: a fifth of a core gone
+
+
+def steal_attribution(report, cpu):
+    """How the run's errors split between seconds in which the hypervisor
+    took at least STEAL_HIGH% of a core and the others. Information, not a
+    goal: a server cannot serve with CPU it is not given."""
+    start = report["started_unix_s"]
+
+    def steal_at(t):
+        mid = start + t + 0.5
+        c = min(cpu, key=lambda c: abs(c["unix_s"] + 0.5 - mid), default=None)
+        return c["steal_pct"] if c else 0.0
+
+    high = low = errors_high = errors_low = 0
+    for s in report.get("timeline") or []:
+        errors = sum(s["errors_by_code"].values())
+        if steal_at(s["t_s"]) >= STEAL_HIGH:
+            high, errors_high = high + 1, errors_high + errors
+        else:
+            low, errors_low = low + 1, errors_low + errors
+    return {
+        "steal_threshold_pct": STEAL_HIGH,
+        "seconds_with_steal": high,
+        "errors_in_them": errors_high,
+        "seconds_without": low,
+        "errors_in_those": errors_low,
+    }
+
+
 def print_shed_seconds(name, rows, medians):
     print(f"{name}: errors in {len(rows)} seconds; medians over the run: {json.dumps(medians)}")
     for r in rows[:40]:
@@ -233,21 +265,24 @@ def main():
         lt = lambda *a: loadtest(addr, args.scenarios, *a)  # noqa: E731
         lt("--concurrency", 2, "--duration", 3)  # warm-up
 
-        cap = lt("--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
-        capacity = cap["throughput_rps"]
-        results["capacity"] = cap
-        print(f"capacity: {capacity:.1f} req/s at concurrency {args.capacity_concurrency}", flush=True)
+        def sampled(name, *a):
+            """A load test with the CPU sampled; its steal, summarized."""
+            with CpuSampler(server.pid) as cpu:
+                report = lt(*a)
+            results[name], results[name + "_cpu"] = report, cpu.samples
+            st = [c["steal_pct"] for c in cpu.samples] or [0.0]
+            return report, f"(CPU steal: median {median(st):.0f}%, max {max(st):.0f}%)"
 
-        unloaded = lt("--rate", round(0.1 * capacity, 2), "--duration", args.unloaded_seconds)
-        results["unloaded"] = unloaded
+        cap, steal = sampled("capacity", "--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
+        capacity = cap["throughput_rps"]
+        print(f"capacity: {capacity:.1f} req/s at concurrency {args.capacity_concurrency} {steal}", flush=True)
+
+        unloaded, steal = sampled("unloaded", "--rate", round(0.1 * capacity, 2), "--duration", args.unloaded_seconds)
         p99_unloaded = unloaded["latency_ms"]["p99"]
-        print(f"unloaded ({0.1 * capacity:.1f} req/s): p99 {p99_unloaded:.1f} ms", flush=True)
+        print(f"unloaded ({0.1 * capacity:.1f} req/s): p99 {p99_unloaded:.1f} ms {steal}", flush=True)
 
         rate = round(args.overload_factor * capacity, 1)
-        with CpuSampler(server.pid) as cpu:
-            over = lt("--rate", rate, "--duration", args.overload_seconds, "--recovery-probe", "--timeline")
-        results["overload"] = over
-        results["overload_cpu"] = cpu.samples
+        over, steal = sampled("overload", "--rate", rate, "--duration", args.overload_seconds, "--recovery-probe", "--timeline")
         codes = over["errors_by_code"]
         shed = codes.get("RESOURCE_EXHAUSTED", 0)
         other = {k: v for k, v in codes.items() if k != "RESOURCE_EXHAUSTED"}
@@ -260,15 +295,14 @@ def main():
         print(
             f"overload ({rate} req/s for {args.overload_seconds:.0f} s): {over['ok']} ok ({over['throughput_rps']:.1f}/s), "
             f"{shed} shed, other errors {other}, accepted p99 {p99_over:.1f} ms "
-            f"({p99_over / p99_unloaded:.2f}x unloaded), recovery {over['recovery_ms']} ms",
+            f"({p99_over / p99_unloaded:.2f}x unloaded), recovery {over['recovery_ms']} ms {steal}",
             flush=True,
         )
 
         if not args.skip_soak:
-            cap2 = lt("--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
-            results["capacity_before_soak"] = cap2
+            cap2, steal = sampled("capacity_before_soak", "--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
             soak_capacity = min(capacity, cap2["throughput_rps"])
-            print(f"capacity before the soak: {cap2['throughput_rps']:.1f} req/s; the soak uses {soak_capacity:.1f}", flush=True)
+            print(f"capacity before the soak: {cap2['throughput_rps']:.1f} req/s {steal}; the soak uses {soak_capacity:.1f}", flush=True)
             soak_rate = round(args.soak_fraction * soak_capacity, 1)
             samples = []
             done = threading.Event()
@@ -304,6 +338,12 @@ def main():
                 flush=True,
             )
             print_shed_seconds("soak", rows, medians)
+            results["soak_steal"] = a = steal_attribution(soak, cpu.samples)
+            print(
+                f"soak: {a['seconds_with_steal']} seconds with CPU steal >= {STEAL_HIGH:.0f}% had {a['errors_in_them']} errors; "
+                f"the other {a['seconds_without']} seconds had {a['errors_in_those']}",
+                flush=True,
+            )
         goals["server still running at the end"] = server.poll() is None
     finally:
         if server.poll() is None:
