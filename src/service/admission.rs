@@ -17,7 +17,10 @@
 //! queue stood still shed 0.3% there. A stall is short and overload is
 //! not, so the rule waits for the queue to stand for longer than a stall
 //! (default 250 ms). It does not ride out the longer stretches in which a
-//! shared machine's capacity drops below the load: those it sheds.
+//! shared machine's capacity drops below the load (measured: seconds in
+//! which the hypervisor took 20-72% of a core): those it sheds, because
+//! riding out seconds would serve the first seconds of every real overload
+//! late.
 //! The same span is needed to switch shedding off: CoDel's decision at the
 //! start of each wait flipped off whenever one waiter was lucky, the queue
 //! refilled, and the served p99 at 4x overload was 26x the unloaded one.
