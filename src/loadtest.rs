@@ -529,11 +529,17 @@ struct Tally {
     latency_us: Histogram<u64>,
     ok: u64,
     errors: BTreeMap<&'static str, u64>,
-    /// With a timeline: per second of completion, the successful latencies
-    /// (µs) and the errors. Raw values, not a histogram per second: a run
-    /// answers at most some thousands of requests a second, and a 10-minute
-    /// soak keeps well under a megabyte.
-    seconds: Option<Vec<(Vec<u32>, BTreeMap<&'static str, u64>)>>,
+    /// With a timeline: one entry per second of completion.
+    seconds: Option<Vec<SecondTally>>,
+}
+
+/// The answers of one second. Raw latencies, not a histogram per second: a
+/// run answers at most some thousands of requests a second, and a 10-minute
+/// soak keeps well under a megabyte.
+#[derive(Default)]
+struct SecondTally {
+    latencies_us: Vec<u32>,
+    errors: BTreeMap<&'static str, u64>,
 }
 
 impl Tally {
@@ -557,14 +563,14 @@ impl Tally {
             Ok(()) => {
                 self.ok += 1;
                 self.latency_us.saturating_record(us);
-                if let Some((latencies, _)) = second {
-                    latencies.push(u32::try_from(us).unwrap_or(u32::MAX));
+                if let Some(second) = second {
+                    second.latencies_us.push(u32::try_from(us).unwrap_or(u32::MAX));
                 }
             }
             Err(code) => {
                 *self.errors.entry(code_name(code)).or_default() += 1;
-                if let Some((_, errors)) = second {
-                    *errors.entry(code_name(code)).or_default() += 1;
+                if let Some(second) = second {
+                    *second.errors.entry(code_name(code)).or_default() += 1;
                 }
             }
         }
@@ -576,7 +582,7 @@ impl Tally {
             seconds
                 .into_iter()
                 .enumerate()
-                .map(|(t, (mut latencies, errors_by_code))| {
+                .map(|(t, SecondTally { latencies_us: mut latencies, errors: errors_by_code })| {
                     latencies.sort_unstable();
                     // Nearest rank, as the HDR histogram's quantiles.
                     let at = |q: f64| {
