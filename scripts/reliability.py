@@ -151,6 +151,13 @@ def median(xs):
 CPU_KEYS = ("busy_pct", "steal_pct", "server_pct", "tester_pct", "other_pct")
 
 
+def cpu_second(report, cpu, t):
+    """The CPU sample that overlaps second t of the load test the most
+    ({} when there is none)."""
+    mid = report["started_unix_s"] + t + 0.5
+    return min(cpu, key=lambda c: abs(c["unix_s"] + 0.5 - mid), default={})
+
+
 def shed_seconds(report, cpu):
     """The seconds of a run in which requests failed, with the run's own
     figures and the machine's CPU use in that second, next to the run's
@@ -161,9 +168,7 @@ def shed_seconds(report, cpu):
     for s in timeline:
         errors = sum(s["errors_by_code"].values())
         if errors:
-            # The CPU second that overlaps this second of the run the most.
-            mid = report["started_unix_s"] + s["t_s"] + 0.5
-            c = min(cpu, key=lambda c: abs(c["unix_s"] + 0.5 - mid), default={})
+            c = cpu_second(report, cpu, s["t_s"])
             rows.append({**s, "errors": errors, **{k: c.get(k) for k in CPU_KEYS}})
     medians = {
         "ok_per_s": median([s["ok"] for s in timeline]),
@@ -180,17 +185,10 @@ def steal_attribution(report, cpu):
     """How the run's errors split between seconds in which the hypervisor
     took at least STEAL_HIGH% of a core and the others. Information, not a
     goal: a server cannot serve with CPU it is not given."""
-    start = report["started_unix_s"]
-
-    def steal_at(t):
-        mid = start + t + 0.5
-        c = min(cpu, key=lambda c: abs(c["unix_s"] + 0.5 - mid), default=None)
-        return c["steal_pct"] if c else 0.0
-
     high = low = errors_high = errors_low = 0
     for s in report.get("timeline") or []:
         errors = sum(s["errors_by_code"].values())
-        if steal_at(s["t_s"]) >= STEAL_HIGH:
+        if cpu_second(report, cpu, s["t_s"]).get("steal_pct", 0.0) >= STEAL_HIGH:
             high, errors_high = high + 1, errors_high + errors
         else:
             low, errors_low = low + 1, errors_low + errors
