@@ -40,6 +40,7 @@ import json
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -144,8 +145,8 @@ class CpuSampler:
 
 
 def median(xs):
-    xs = sorted(xs)
-    return xs[len(xs) // 2] if xs else float("nan")
+    """statistics.median, but NaN for no samples (a phase too short to sample)."""
+    return statistics.median(xs) if xs else float("nan")
 
 
 CPU_KEYS = ("busy_pct", "steal_pct", "server_pct", "tester_pct", "other_pct")
