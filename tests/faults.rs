@@ -82,6 +82,7 @@ async fn start(fail_on: usize, policy: BatchPolicy, max_concurrent: usize, max_q
         max_queue_wait: None,
         queue_target: None,
         queue_standing: std::time::Duration::ZERO,
+        queue_shed_depth: 0,
         raster_workers: 4,
         motion_chunk: 8,
         max_motion_agents: 64,

@@ -207,6 +207,7 @@ async fn a_standing_queue_sheds_after_the_target_wait_and_the_server_recovers() 
     cfg.server.max_queued_requests = 256;
     cfg.server.queue_target_ms = 2;
     cfg.server.queue_standing_ms = 10;
+    cfg.server.queue_shed_depth = 4;
     let server = start(cfg).await;
     let client = server.client().await;
     let record = womd_records().remove(0);
@@ -239,6 +240,41 @@ async fn a_standing_queue_sheds_after_the_target_wait_and_the_server_recovers() 
     for _ in 0..3 {
         client.clone().predict_interaction(womd_request(&record)).await.expect("recovered");
     }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_queue_no_deeper_than_the_shed_depth_is_served_however_long_it_stands() {
+    // A dip in capacity: a few more requests than the one slot takes wait
+    // for far longer than queue_standing_ms, but never more than
+    // queue_shed_depth of them, so none is shed.
+    let mut cfg = config();
+    cfg.server.max_concurrent_requests = 1;
+    cfg.server.queue_target_ms = 2;
+    cfg.server.queue_standing_ms = 10;
+    cfg.server.queue_shed_depth = 8;
+    let server = start(cfg).await;
+    let client = server.client().await;
+    let record = womd_records().remove(0);
+    let mut slowest = Duration::ZERO;
+    for _ in 0..3 {
+        let tasks: Vec<_> = (0..6)
+            .map(|_| {
+                let (mut c, req) = (client.clone(), womd_request(&record));
+                tokio::spawn(async move {
+                    let t = std::time::Instant::now();
+                    c.predict_interaction(req).await.map(|_| t.elapsed())
+                })
+            })
+            .collect();
+        for t in tasks {
+            let took = t.await.unwrap().expect("a queue of five is served, not shed");
+            slowest = slowest.max(took);
+        }
+    }
+    // The last of each wave waited for five others: a standing queue, far
+    // past the 10 ms span.
+    assert!(slowest > Duration::from_millis(30), "the queue stood: {slowest:?}");
     server.stop().await.unwrap();
 }
 

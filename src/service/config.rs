@@ -45,16 +45,22 @@ pub struct ServerConfig {
     /// Longest a request waits in that queue for a pipeline slot before it
     /// is shed with RESOURCE_EXHAUSTED (milliseconds; 0 = no limit).
     pub max_queue_wait_ms: u64,
-    /// Overload rule (`service::admission`): once the queue has stood (more
-    /// requests waiting than the pipeline takes at once) for
+    /// Overload rule (`service::admission`): once more than
+    /// `queue_shed_depth` requests have been waiting for a slot for
     /// `queue_standing_ms`, a request that has waited this long for a slot
-    /// is shed while it still stands, which bounds the served requests'
-    /// latency under overload. Milliseconds; 0 = off.
+    /// is shed while more wait than the pipeline takes at once, which bounds
+    /// the served requests' latency under overload. Milliseconds; 0 = off.
     pub queue_target_ms: u64,
-    /// How long the queue must stand before that rule sheds anyone, and
-    /// stay short before it stops: longer than the stalls a healthy server
-    /// rides out (milliseconds; 0 = shed as soon as it stands).
+    /// How long the queue must be deep before that rule sheds anyone, and
+    /// short (no more waiting than the pipeline takes) before it stops:
+    /// longer than the stalls a healthy server rides out (milliseconds;
+    /// 0 = shed as soon as it is deep).
     pub queue_standing_ms: u64,
+    /// Waiting requests beyond which the queue is deep: the sign of
+    /// overload, where a dip in capacity leaves only a few waiting. Bounds
+    /// the queueing a dip costs (about depth / throughput). Values below
+    /// `max_concurrent_requests` mean `max_concurrent_requests`.
+    pub queue_shed_depth: usize,
     /// Threads that decode, validate and rasterize (blocking pool, never the
     /// async runtime's threads). 0 = the number of cores.
     pub raster_workers: usize,
@@ -78,6 +84,7 @@ impl Default for ServerConfig {
             max_queue_wait_ms: 0,
             queue_target_ms: 5,
             queue_standing_ms: 250,
+            queue_shed_depth: 16,
             raster_workers: 0,
             max_motion_agents: 64,
             drain_timeout_s: 20.0,

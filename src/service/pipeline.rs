@@ -23,7 +23,7 @@ use crate::inference::{AirSpec, InferenceError, JointPrediction, JointSpec, Marg
 use crate::proto::air2::v1 as api;
 use crate::scene::{AgentType, Limits, Scene, SceneError};
 
-use super::admission::QueueWait;
+use super::admission::{QueueWait, Rule};
 use super::batcher::{BatchError, Batcher};
 use super::telemetry;
 
@@ -83,6 +83,9 @@ pub struct PipelineLimits {
     /// How long the queue stands (or stays short) before shedding starts
     /// (or stops).
     pub queue_standing: std::time::Duration,
+    /// A queue of more waiters than this is deep: only a deep queue starts
+    /// shedding (values below `max_concurrent` mean `max_concurrent`).
+    pub queue_shed_depth: usize,
     pub raster_workers: usize,
     /// Images per inference call a motion request is cut into.
     pub motion_chunk: usize,
@@ -211,8 +214,11 @@ impl Pipeline {
             queue_wait: QueueWait::new(
                 limits.queue_target,
                 limits.max_queue_wait,
-                limits.max_concurrent,
-                limits.queue_standing,
+                Rule {
+                    concurrency: limits.max_concurrent,
+                    deep_above: limits.queue_shed_depth,
+                    span: limits.queue_standing,
+                },
             ),
             air,
             joint,

@@ -170,6 +170,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
         max_queue_wait: (cfg.server.max_queue_wait_ms > 0).then(|| Duration::from_millis(cfg.server.max_queue_wait_ms)),
         queue_target: (cfg.server.queue_target_ms > 0).then(|| Duration::from_millis(cfg.server.queue_target_ms)),
         queue_standing: Duration::from_millis(cfg.server.queue_standing_ms),
+        queue_shed_depth: cfg.server.queue_shed_depth,
         raster_workers: cfg.raster_workers(),
         motion_chunk: cfg.batching.max_batch_size,
         max_motion_agents: cfg.server.max_motion_agents,
