@@ -33,6 +33,16 @@ summary table; exits non-zero when a goal is missed. Needs
 
 The load tester shares the machine with the server, so on a 2-core machine
 the client's own CPU use is part of what the server competes with.
+
+Dips in capacity on demand: --dip-every S starts --dip-threads busy-loop
+processes every S seconds of the soak, for --dip-seconds each, which take
+the server's CPU the way a noisy neighbour or the hypervisor does (their
+CPU shows as "other"). The summary lists each dip's errors and slowest
+answer, so a shedding rule can be tried against dips of a known size
+instead of waiting for the machine to have them:
+
+    python3 scripts/reliability.py --skip-overload --soak-seconds 300 \
+        --dip-every 20 --dip-seconds 2 --out out/reliability/dips
 """
 
 import argparse
@@ -82,6 +92,11 @@ def proc_ticks(pid):
     return int(fields[11]) + int(fields[12])  # utime + stime
 
 
+# Busy-loop processes of an injected dip: children of this script that are
+# not the load tester.
+HOG_PIDS = set()
+
+
 def tester_ticks(server_pid):
     """CPU of this script's other children: the load tester."""
     me = os.getpid()
@@ -93,7 +108,7 @@ def tester_ticks(server_pid):
         except OSError:
             pass
     total = 0
-    for pid in pids - {server_pid}:
+    for pid in pids - {server_pid} - HOG_PIDS:
         try:
             total += proc_ticks(pid)
         except OSError:  # it just exited
@@ -214,6 +229,60 @@ def print_shed_seconds(name, rows, medians):
         print(f"  ... {len(rows) - 40} more in the report")
 
 
+class Dips:
+    """Every `every` seconds (from `every` on) starts `threads` busy loops
+    for `seconds`; records when each dip began and ended (unix seconds)."""
+
+    def __init__(self, every, seconds, threads):
+        self.every, self.seconds, self.threads = every, seconds, threads
+        self.spans, self.done = [], threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self):
+        while not self.done.wait(self.every):
+            hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.threads)]
+            HOG_PIDS.update(h.pid for h in hogs)
+            start = time.time()
+            self.done.wait(self.seconds)
+            for h in hogs:
+                h.kill()
+                h.wait()
+            self.spans.append({"start_unix_s": start, "end_unix_s": time.time()})
+            HOG_PIDS.difference_update(h.pid for h in hogs)
+
+    def __enter__(self):
+        if self.every > 0:
+            self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.done.set()
+        if self.thread.is_alive():
+            self.thread.join()
+
+
+def dip_summary(report, cpu, spans):
+    """Per dip: the load test's seconds it touched (and the one after, as
+    the queue drains), their errors and slowest answer, and the CPU the
+    busy loops (other) and the server had in the dip's seconds."""
+    t0 = report["started_unix_s"]
+    timeline = {s["t_s"]: s for s in report.get("timeline") or []}
+    rows = []
+    for d in spans:
+        first, last = int(d["start_unix_s"] - t0), int(d["end_unix_s"] - t0) + 1
+        secs = [timeline[t] for t in range(first, last + 1) if t in timeline]
+        inside = [cpu_second(report, cpu, t) for t in range(first, last)]
+        rows.append({
+            **d,
+            "t_s": first,
+            "errors": sum(sum(s["errors_by_code"].values()) for s in secs),
+            "max_ms": max((s["max_ms"] for s in secs if s["max_ms"] is not None), default=None),
+            "other_pct": median([c["other_pct"] for c in inside if c]),
+            "server_pct": median([c["server_pct"] for c in inside if c]),
+        })
+    return rows
+
+
 def loadtest(addr, scenarios, *args):
     cmd = [str(BIN), "loadtest", "--addr", addr, "--scenarios", str(scenarios), "--json", *map(str, args)]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
@@ -233,6 +302,10 @@ def main():
     ap.add_argument("--soak-seconds", type=float, default=600)
     ap.add_argument("--warmup-seconds", type=float, default=60, help="soak: RSS reference taken this long in")
     ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--skip-overload", action="store_true", help="only capacity and the soak (with --dip-every: try a shedding rule)")
+    ap.add_argument("--dip-every", type=float, default=0, help="soak: start an injected dip in capacity every this many seconds (0 = none)")
+    ap.add_argument("--dip-seconds", type=float, default=2, help="how long each dip lasts")
+    ap.add_argument("--dip-threads", type=int, default=1, help="busy-loop processes per dip")
     ap.add_argument(
         "--env", action="append", default=[], metavar="KEY=VALUE", help="server config override, e.g. AIR2__SERVER__MAX_QUEUE_WAIT_MS=10"
     )
@@ -276,27 +349,28 @@ def main():
         capacity = cap["throughput_rps"]
         print(f"capacity: {capacity:.1f} req/s at concurrency {args.capacity_concurrency} {steal}", flush=True)
 
-        unloaded, steal = sampled("unloaded", "--rate", round(0.1 * capacity, 2), "--duration", args.unloaded_seconds)
-        p99_unloaded = unloaded["latency_ms"]["p99"]
-        print(f"unloaded ({0.1 * capacity:.1f} req/s): p99 {p99_unloaded:.1f} ms {steal}", flush=True)
+        if not args.skip_overload:
+            unloaded, steal = sampled("unloaded", "--rate", round(0.1 * capacity, 2), "--duration", args.unloaded_seconds)
+            p99_unloaded = unloaded["latency_ms"]["p99"]
+            print(f"unloaded ({0.1 * capacity:.1f} req/s): p99 {p99_unloaded:.1f} ms {steal}", flush=True)
 
-        rate = round(args.overload_factor * capacity, 1)
-        over, steal = sampled("overload", "--rate", rate, "--duration", args.overload_seconds, "--recovery-probe", "--timeline")
-        codes = over["errors_by_code"]
-        shed = codes.get("RESOURCE_EXHAUSTED", 0)
-        other = {k: v for k, v in codes.items() if k != "RESOURCE_EXHAUSTED"}
-        p99_over = over["latency_ms"]["p99"] if over["latency_ms"] else float("inf")
-        alive = server.poll() is None
-        goals["overload: server keeps running"] = alive
-        goals["overload: sheds with RESOURCE_EXHAUSTED, no other error"] = shed > 0 and not other
-        goals["overload: accepted p99 <= 2x unloaded p99"] = p99_over <= 2 * p99_unloaded
-        goals["overload: recovers within 1 s"] = over["recovery_ms"] is not None and over["recovery_ms"] <= 1000
-        print(
-            f"overload ({rate} req/s for {args.overload_seconds:.0f} s): {over['ok']} ok ({over['throughput_rps']:.1f}/s), "
-            f"{shed} shed, other errors {other}, accepted p99 {p99_over:.1f} ms "
-            f"({p99_over / p99_unloaded:.2f}x unloaded), recovery {over['recovery_ms']} ms {steal}",
-            flush=True,
-        )
+            rate = round(args.overload_factor * capacity, 1)
+            over, steal = sampled("overload", "--rate", rate, "--duration", args.overload_seconds, "--recovery-probe", "--timeline")
+            codes = over["errors_by_code"]
+            shed = codes.get("RESOURCE_EXHAUSTED", 0)
+            other = {k: v for k, v in codes.items() if k != "RESOURCE_EXHAUSTED"}
+            p99_over = over["latency_ms"]["p99"] if over["latency_ms"] else float("inf")
+            alive = server.poll() is None
+            goals["overload: server keeps running"] = alive
+            goals["overload: sheds with RESOURCE_EXHAUSTED, no other error"] = shed > 0 and not other
+            goals["overload: accepted p99 <= 2x unloaded p99"] = p99_over <= 2 * p99_unloaded
+            goals["overload: recovers within 1 s"] = over["recovery_ms"] is not None and over["recovery_ms"] <= 1000
+            print(
+                f"overload ({rate} req/s for {args.overload_seconds:.0f} s): {over['ok']} ok ({over['throughput_rps']:.1f}/s), "
+                f"{shed} shed, other errors {other}, accepted p99 {p99_over:.1f} ms "
+                f"({p99_over / p99_unloaded:.2f}x unloaded), recovery {over['recovery_ms']} ms {steal}",
+                flush=True,
+            )
 
         if not args.skip_soak:
             cap2, steal = sampled("capacity_before_soak", "--concurrency", args.capacity_concurrency, "--duration", args.capacity_seconds)
@@ -314,7 +388,7 @@ def main():
 
             sampler = threading.Thread(target=sample)
             sampler.start()
-            with CpuSampler(server.pid) as cpu:
+            with CpuSampler(server.pid) as cpu, Dips(args.dip_every, args.dip_seconds, args.dip_threads) as dips:
                 soak = lt("--rate", soak_rate, "--duration", args.soak_seconds, "--timeline")
             done.set()
             sampler.join()
@@ -343,6 +417,17 @@ def main():
                 f"the other {a['seconds_without']} seconds had {a['errors_in_those']}",
                 flush=True,
             )
+            if args.dip_every > 0:
+                results["soak_dips"] = rows = dip_summary(soak, cpu.samples, dips.spans)
+                print(
+                    f"soak: {len(rows)} injected dips of {args.dip_seconds:g} s ({args.dip_threads} busy loop(s)), "
+                    f"{sum(r['errors'] for r in rows)} errors in them; busy loops' CPU median "
+                    f"{median([r['other_pct'] for r in rows]):.0f}%, the server's {median([r['server_pct'] for r in rows]):.0f}%",
+                    flush=True,
+                )
+                for r in rows:
+                    print(f"  dip at t={r['t_s']:>4} s: errors {r['errors']:>3}  slowest {r['max_ms']} ms  "
+                          f"busy loops {r['other_pct']}%  server {r['server_pct']}%")
         goals["server still running at the end"] = server.poll() is None
     finally:
         if server.poll() is None:
