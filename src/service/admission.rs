@@ -23,10 +23,14 @@
 //!   for a second or two (the hypervisor taking 20-72% of a core), the queue
 //!   stands a few requests deep, and the rule cut it. Served without the
 //!   rule, those dips cost at most ~110 ms of queueing (a dozen requests).
-//! - Overload is not a few requests deep: at 4x the queue passes 16 within
-//!   ~40 ms. So depth, not only time, tells a dip from an overload, and the
-//!   depth bounds what a dip can cost the requests it serves (16 waiting at
-//!   ~100 req/s: ~160 ms).
+//! - Overload is not a few dozen requests deep: at 4x the queue passes 32
+//!   within ~100 ms. So depth, not only time, tells a dip from an overload,
+//!   and the depth bounds what a dip costs the requests it serves (32
+//!   waiting at ~100 req/s: ~300 ms). A dip whose backlog passes it is shed
+//!   like an overload: by then answers would be seconds late. Injected dips
+//!   (`scripts/reliability.py --dip-every`, two busy loops for 2 s) were
+//!   ridden out in 2 of 13 with the old rule, 2 of 8 with a depth of 16
+//!   and 6 of 8 with 32 (README "Dips in capacity").
 //! - The span is needed to switch shedding off too: CoDel's decision at the
 //!   start of each wait flipped off whenever one waiter was lucky, the queue
 //!   refilled, and the served p99 at 4x overload was 26x the unloaded one.

@@ -84,7 +84,7 @@ impl Default for ServerConfig {
             max_queue_wait_ms: 0,
             queue_target_ms: 5,
             queue_standing_ms: 250,
-            queue_shed_depth: 16,
+            queue_shed_depth: 32,
             raster_workers: 0,
             max_motion_agents: 64,
             drain_timeout_s: 20.0,
