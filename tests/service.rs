@@ -200,33 +200,56 @@ async fn overload_is_shed_at_once_and_the_server_recovers() {
     server.stop().await.unwrap();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_standing_queue_sheds_after_the_target_wait_and_the_server_recovers() {
+/// One pipeline slot and the overload rule at test speed (a 2 ms target, a
+/// 10 ms span), with the given depth.
+fn one_slot_shedding(depth: usize) -> air2::service::Config {
     let mut cfg = config();
     cfg.server.max_concurrent_requests = 1;
     cfg.server.max_queued_requests = 256;
     cfg.server.queue_target_ms = 2;
     cfg.server.queue_standing_ms = 10;
-    cfg.server.queue_shed_depth = 4;
-    let server = start(cfg).await;
+    cfg.server.queue_shed_depth = depth;
+    cfg
+}
+
+/// `n` interaction requests at once; how long each took, or its status.
+async fn wave(
+    client: &api::prediction_service_client::PredictionServiceClient<tonic::transport::Channel>,
+    record: &[u8],
+    n: usize,
+) -> Vec<Result<Duration, tonic::Status>> {
+    let tasks: Vec<_> = (0..n)
+        .map(|_| {
+            let (mut c, req) = (client.clone(), womd_request(record));
+            tokio::spawn(async move {
+                let t = std::time::Instant::now();
+                c.predict_interaction(req).await.map(|_| t.elapsed())
+            })
+        })
+        .collect();
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await.unwrap());
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_standing_queue_sheds_after_the_target_wait_and_the_server_recovers() {
+    let server = start(one_slot_shedding(4)).await;
     let client = server.client().await;
     let record = womd_records().remove(0);
     // Sequential requests never queue: none is shed.
     for _ in 0..5 {
         client.clone().predict_interaction(womd_request(&record)).await.expect("no queue, no shedding");
     }
-    // Waves of 24 at once: far more waiting than the one slot takes.
+    // Waves of 24 at once: far more waiting than the one slot takes, and
+    // deeper than 4.
     let (mut ok, mut shed) = (0, 0);
     for _ in 0..4 {
-        let tasks: Vec<_> = (0..24)
-            .map(|_| {
-                let (mut c, req) = (client.clone(), womd_request(&record));
-                tokio::spawn(async move { c.predict_interaction(req).await.map(drop) })
-            })
-            .collect();
-        for t in tasks {
-            match t.await.unwrap() {
-                Ok(()) => ok += 1,
+        for r in wave(&client, &record, 24).await {
+            match r {
+                Ok(_) => ok += 1,
                 Err(s) => {
                     assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
                     assert!(s.message().contains("in a standing queue"), "{}", s.message());
@@ -248,28 +271,13 @@ async fn a_queue_no_deeper_than_the_shed_depth_is_served_however_long_it_stands(
     // A dip in capacity: a few more requests than the one slot takes wait
     // for far longer than queue_standing_ms, but never more than
     // queue_shed_depth of them, so none is shed.
-    let mut cfg = config();
-    cfg.server.max_concurrent_requests = 1;
-    cfg.server.queue_target_ms = 2;
-    cfg.server.queue_standing_ms = 10;
-    cfg.server.queue_shed_depth = 8;
-    let server = start(cfg).await;
+    let server = start(one_slot_shedding(8)).await;
     let client = server.client().await;
     let record = womd_records().remove(0);
     let mut slowest = Duration::ZERO;
     for _ in 0..3 {
-        let tasks: Vec<_> = (0..6)
-            .map(|_| {
-                let (mut c, req) = (client.clone(), womd_request(&record));
-                tokio::spawn(async move {
-                    let t = std::time::Instant::now();
-                    c.predict_interaction(req).await.map(|_| t.elapsed())
-                })
-            })
-            .collect();
-        for t in tasks {
-            let took = t.await.unwrap().expect("a queue of five is served, not shed");
-            slowest = slowest.max(took);
+        for r in wave(&client, &record, 6).await {
+            slowest = slowest.max(r.expect("a queue of five is served, not shed"));
         }
     }
     // The last of each wave waited for five others: a standing queue, far
