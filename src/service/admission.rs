@@ -27,7 +27,7 @@
 //!   within ~100 ms. So depth, not only time, tells a dip from an overload,
 //!   and the depth bounds what a dip costs the requests it serves (32
 //!   waiting at ~100 req/s: ~300 ms). A dip whose backlog passes it is shed
-//!   like an overload: by then answers would be seconds late. Injected dips
+//!   like an overload: its answers would be later still. Injected dips
 //!   (`scripts/reliability.py --dip-every`, two busy loops for 2 s) were
 //!   ridden out in 2 of 13 with the old rule, 2 of 8 with a depth of 16
 //!   and 6 of 8 with 32 (README "Dips in capacity").
