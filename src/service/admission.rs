@@ -30,7 +30,8 @@
 //!   like an overload: its answers would be later still. Injected dips
 //!   (`scripts/reliability.py --dip-every`, two busy loops for 2 s) were
 //!   ridden out in 2 of 13 with the old rule, 2 of 8 with a depth of 16
-//!   and 6 of 8 with 32 (README "Dips in capacity").
+//!   and 12 of 21 with 32 (README "Dips in capacity"); a dip that does
+//!   pass the depth sheds more than before, since the queue is longer.
 //! - The span is needed to switch shedding off too: CoDel's decision at the
 //!   start of each wait flipped off whenever one waiter was lucky, the queue
 //!   refilled, and the served p99 at 4x overload was 26x the unloaded one.
