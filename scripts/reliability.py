@@ -42,7 +42,10 @@ answer, so a shedding rule can be tried against dips of a known size
 instead of waiting for the machine to have them:
 
     python3 scripts/reliability.py --skip-overload --soak-seconds 300 \
-        --dip-every 20 --dip-seconds 2 --out out/reliability/dips
+        --dip-every 20 --dip-seconds 2 --dip-threads 2 --out out/reliability/dips
+
+(the README's "Dips in capacity" runs: two busy loops took 85-90% of a
+core; one takes about half as much)
 """
 
 import argparse
