@@ -58,6 +58,37 @@ fn compile_protos() {
         .build_client(true)
         .compile_fds(fds)
         .expect("generated code must be written");
+    raw_request_server();
+}
+
+/// The server side of `air2.v1.PredictionService` as the service runs it:
+/// the same routes and responses, but each request arrives still encoded
+/// (`service::codec::Encoded`), so it is counted and decoded after
+/// admission, on the blocking pool, instead of by the codec on the async
+/// threads before any limit applies. Clients keep the prost-generated code.
+fn raw_request_server() {
+    let method = |name: &str, route: &str, input: &str, output: &str| {
+        tonic_build::manual::Method::builder()
+            .name(name)
+            .route_name(route)
+            .input_type(format!("crate::service::codec::Encoded<crate::proto::air2::v1::{input}>"))
+            .output_type(format!("crate::proto::air2::v1::{output}"))
+            .codec_path("crate::service::codec::EncodedCodec")
+            .build()
+    };
+    let service = tonic_build::manual::Service::builder()
+        .name("PredictionService")
+        .package("air2.v1")
+        .method(method(
+            "predict_interaction",
+            "PredictInteraction",
+            "PredictInteractionRequest",
+            "PredictInteractionResponse",
+        ))
+        .method(method("predict_motion", "PredictMotion", "PredictMotionRequest", "PredictMotionResponse"))
+        .method(method("get_model_info", "GetModelInfo", "GetModelInfoRequest", "GetModelInfoResponse"))
+        .build();
+    tonic_build::manual::Builder::new().build_client(false).build_server(true).compile(&[service]);
 }
 
 fn fetch_onnxruntime() -> Result<(), String> {

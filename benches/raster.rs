@@ -1,13 +1,15 @@
 //! One 224x448 raster: (a) a WOMD-sized scene (~300 map features, ~20k
 //! points, 80 agents; `fixture::FixtureSpec::womd_sized`), (b) a small scene,
 //! (c) the re-rasterization overlay on a base image, (d) the real WOMD scene
-//! of ../shared/womd/real-1.tfrecord where present. Single-threaded.
+//! of ../shared/womd/real-1.tfrecord where present, (e) how soon a lane of
+//! a million points zig-zagging across the view is refused by the default
+//! `DrawBudget` (unbudgeted it takes seconds). Single-threaded.
 //!
 //! cargo bench --bench raster
 
 use air2::fixture::{FixtureSpec, scenario};
-use air2::raster::{RasterConfig, Rasterizer};
-use air2::scene::{Limits, Scene};
+use air2::raster::{DrawBudget, RasterConfig, RasterError, Rasterizer};
+use air2::scene::{FeatureKind, LaneType, Limits, MapFeature, Scene};
 use criterion::{Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 
@@ -37,6 +39,23 @@ fn bench(c: &mut Criterion) {
         let agent = scene.agent_index(1676).unwrap();
         g.bench_function("real-1/base", |b| b.iter(|| r.render(black_box(&scene), agent, None).unwrap()));
     }
+
+    let mut zigzag = small.clone();
+    let view = r.view(&zigzag, 0).unwrap();
+    let points = (0..1_000_000)
+        .map(|i| {
+            let (x, y) = view.to_world(if i % 2 == 0 { 0.0 } else { 447.0 }, (i * 37 % 224) as f64);
+            [x, y]
+        })
+        .collect();
+    zigzag.map_features.push(MapFeature::new(-1, FeatureKind::Lane(LaneType::SurfaceStreet), points));
+    let budget = DrawBudget::default();
+    g.bench_function("zigzag_1e6_budget", |b| {
+        b.iter(|| {
+            let refused = r.render_within(black_box(&zigzag), 0, None, &budget);
+            assert!(matches!(refused, Err(RasterError::TooMuchToDraw { .. })));
+        })
+    });
     g.finish();
 
     let bytes = prost::Message::encode_to_vec(&scenario(&FixtureSpec::womd_sized(3)));

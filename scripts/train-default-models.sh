@@ -45,6 +45,11 @@ steps = $AIR_STEPS
 seed = $SEED
 TOML
 step $T train-air --config "$WORK/air.toml"
+# The pairs' partners are drawn by this AIR model: the shard records its name,
+# version and sha256, train-air2 writes them into AIR²'s metadata
+# (`partner_air`) and calibrate keeps them, so the server serves this AIR² only
+# with this very air.onnx (models/README.md "Recording the AIR model"; a model
+# exported without the record gets it from `air2-train record-air`).
 step $T examples --scenarios "$WORK/data/train.tfrecord" --out "$WORK/data/pairs-rr" \
     --kind interaction-rerasterized --air "$WORK/runs/air/air.onnx"
 cat > "$WORK/joint.toml" <<TOML

@@ -8,6 +8,13 @@
 //! [`ModelMetadata::check`] refuses what this build cannot honour (another
 //! contract version, another feature layout, wrong shapes), and the server
 //! refuses to start with such a model.
+//!
+//! A re-rasterized AIR² also depends on one particular AIR model: its inputs
+//! show the partner's future as that AIR predicts it. Its metadata records
+//! that model ([`ModelMetadata::partner_air`]) and the server refuses to pair
+//! it with any other ([`ModelMetadata::check_partner_air`]). What the graph
+//! bakes in never changes after export: [`ModelMetadata::write_into_onnx`]
+//! only rewrites what is fitted or recorded afterwards.
 
 use serde::{Deserialize, Serialize};
 
@@ -17,7 +24,10 @@ use crate::raster::{RasterConfig, RasterError};
 use crate::scene::{FUTURE_STEPS, HISTORY_STEPS};
 use crate::spline::NUM_CONTROL_POINTS;
 
-/// Bumped on any change to the tensors or their meaning.
+/// Bumped on any change to the tensors or their meaning. Optional metadata
+/// that an older build cannot honour (`decoding`, `partner_air`) needs no
+/// bump: `deny_unknown_fields` makes that build refuse the model anyway,
+/// while older models stay readable here.
 pub const CONTRACT_VERSION: u32 = 1;
 /// The ONNX `metadata_props` key holding the JSON metadata.
 pub const METADATA_KEY: &str = "air2.metadata";
@@ -90,6 +100,14 @@ pub struct ModelMetadata {
     /// older models: the plain softmax.
     #[serde(default, skip_serializing_if = "Decoding::is_plain")]
     pub decoding: Decoding,
+    /// Re-rasterized AIR² only: the AIR model whose top-1 predictions drew
+    /// the partners of its training images. Served with any other AIR, the
+    /// partners' futures would come from a model it never saw, however well
+    /// the raster configs match. Absent in older models, which the server
+    /// then refuses to pair ([`ModelMetadata::check_partner_air`]); set at
+    /// export, or afterwards only by [`ModelMetadata::record_partner_air`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partner_air: Option<AirIdentity>,
     /// Free-form provenance (data, seeds, commands, wall time).
     #[serde(default)]
     pub training: serde_json::Value,
@@ -136,6 +154,69 @@ impl Decoding {
     }
 }
 
+/// Which AIR model, exactly: the name and version of its contract and the
+/// sha256 of its ONNX file, so that a re-exported or re-calibrated file
+/// under the same name and version still counts as another model.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AirIdentity {
+    pub name: String,
+    pub version: String,
+    /// [`sha256_hex`] of the AIR model's .onnx file.
+    pub sha256: String,
+}
+
+impl AirIdentity {
+    /// The identity of the AIR model `air` (its contract) whose file has
+    /// digest `sha256` (hex, either case).
+    pub fn new(air: &ModelMetadata, sha256: &str) -> Self {
+        Self { name: air.name.clone(), version: air.version.clone(), sha256: sha256.to_ascii_lowercase() }
+    }
+
+    /// The identity of an AIR model file; refuses anything but an AIR model
+    /// whose contract this build can honour.
+    pub fn of_onnx(bytes: &[u8]) -> Result<Self, ContractError> {
+        let air = ModelMetadata::from_onnx(bytes)?;
+        if air.kind != ModelKind::Air {
+            return Err(ContractError::Mismatch(format!(
+                "`{}` {} is an AIR² model, not an AIR model",
+                air.name, air.version
+            )));
+        }
+        Ok(Self::new(&air, &sha256_hex(bytes)))
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.name.is_empty() || self.version.is_empty() {
+            return Err("partner_air needs the AIR model's name and version".into());
+        }
+        let hex = |c: char| c.is_ascii_digit() || ('a'..='f').contains(&c);
+        if self.sha256.len() != 64 || !self.sha256.chars().all(hex) {
+            return Err(format!("partner_air.sha256 {:?} is not 64 lowercase hex digits", self.sha256));
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Display for AirIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "AIR `{}` version {} (sha256 {})", self.name, self.version, self.sha256)
+    }
+}
+
+/// Lowercase hex sha256 of `bytes`: how [`AirIdentity`] names a model file.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    format!("{:x}", Sha256::digest(bytes))
+}
+
+/// The metadata fields that [`ModelMetadata::write_into_onnx`] may change:
+/// nothing in the graph depends on them. `decoding` is fitted after training
+/// (`air2-train calibrate`), `version` names the new file, and `training` is
+/// free-form provenance (the calibration records its grid there) that the
+/// server never reads.
+const REWRITABLE: [&str; 3] = ["decoding", "version", "training"];
+
 #[derive(Debug, thiserror::Error)]
 pub enum ContractError {
     #[error("model metadata: no `{METADATA_KEY}` entry (not an air2 model?)")]
@@ -168,6 +249,7 @@ impl ModelMetadata {
             future_steps: FUTURE_STEPS,
             control_points: NUM_CONTROL_POINTS,
             decoding: Decoding::default(),
+            partner_air: None,
             training: serde_json::Value::Null,
         }
     }
@@ -185,7 +267,103 @@ impl ModelMetadata {
 
     /// `bytes` (an ONNX model) with this metadata in place of its own:
     /// the weights and graph are untouched (a calibrated copy of a model).
+    ///
+    /// Only `decoding`, `version` and `training` may differ from the
+    /// metadata already in `bytes`: the rest describes what the graph bakes
+    /// in (kind, raster config, anchors, shapes) or what it was trained on
+    /// (`partner_air`, see [`Self::record_partner_air`]), and rewriting it
+    /// would make the metadata lie about the graph. `name` stays too: it is
+    /// half of the identity a re-rasterized AIR² records of its AIR.
     pub fn write_into_onnx(&self, bytes: &[u8]) -> Result<Vec<u8>, ContractError> {
+        self.check()?;
+        let current = Self::from_onnx(bytes)?;
+        let changed: Vec<String> =
+            changed_fields(&current, self).into_iter().filter(|f| !REWRITABLE.contains(&f.as_str())).collect();
+        if !changed.is_empty() {
+            return Err(ContractError::Mismatch(format!(
+                "write_into_onnx may change only {}; refusing to change {} of `{}` {}",
+                REWRITABLE.join(", "),
+                changed.join(", "),
+                current.name,
+                current.version
+            )));
+        }
+        self.replace_in_onnx(bytes)
+    }
+
+    /// `bytes` (a re-rasterized AIR² model) with `air_onnx` (the AIR model
+    /// file that drew its training images) recorded as its `partner_air`,
+    /// and `version` as its version: for a model exported before the record
+    /// existed. Nothing else changes. The AIR model must be able to draw
+    /// this model's partners (the same raster config). The record is a fact
+    /// of training, so a different one already there is refused, and the
+    /// same one is kept (running it again only sets the version).
+    pub fn record_partner_air(bytes: &[u8], air_onnx: &[u8], version: &str) -> Result<Vec<u8>, ContractError> {
+        let mut meta = Self::from_onnx(bytes)?;
+        let air = Self::from_onnx(air_onnx)?;
+        if air.raster != meta.raster {
+            return Err(ContractError::Mismatch(format!(
+                "AIR `{}` {} has another raster config than AIR² `{}` {}, so it cannot have drawn its images",
+                air.name, air.version, meta.name, meta.version
+            )));
+        }
+        meta.set_partner_air(AirIdentity::of_onnx(air_onnx)?)?;
+        meta.version = version.into();
+        meta.check()?;
+        meta.replace_in_onnx(bytes)
+    }
+
+    /// Records `air` as the AIR model that drew this re-rasterized AIR²'s
+    /// training images (the trainer, at export). Refuses any other model,
+    /// and a record that differs from one already set.
+    pub fn set_partner_air(&mut self, air: AirIdentity) -> Result<(), ContractError> {
+        if (self.kind, self.raster_mode) != (ModelKind::Air2, Some(RasterMode::Rerasterized)) {
+            return Err(ContractError::Mismatch(format!(
+                "`{}` {} is not a re-rasterized AIR² model: no AIR model drew its images",
+                self.name, self.version
+            )));
+        }
+        air.validate().map_err(ContractError::Mismatch)?;
+        match &self.partner_air {
+            Some(p) if *p != air => Err(ContractError::Mismatch(format!(
+                "AIR² `{}` {} already records {p} as the AIR model of its training images, not {air}",
+                self.name, self.version
+            ))),
+            _ => {
+                self.partner_air = Some(air);
+                Ok(())
+            }
+        }
+    }
+
+    /// Refuses to serve this model with the AIR model `air` (its contract)
+    /// whose file has digest `air_sha256` ([`sha256_hex`]) unless it is the
+    /// AIR model this model was trained with. Only a re-rasterized AIR²
+    /// depends on one: green-mode AIR² and AIR models pass.
+    pub fn check_partner_air(&self, air: &ModelMetadata, air_sha256: &str) -> Result<(), ContractError> {
+        if (self.kind, self.raster_mode) != (ModelKind::Air2, Some(RasterMode::Rerasterized)) {
+            return Ok(());
+        }
+        if air.kind != ModelKind::Air {
+            return Err(ContractError::Mismatch(format!("`{}` {} is not an AIR model", air.name, air.version)));
+        }
+        let given = AirIdentity::new(air, air_sha256);
+        match &self.partner_air {
+            None => Err(ContractError::Mismatch(format!(
+                "re-rasterized AIR² `{}` {} records no AIR model for its training images, so it cannot be served \
+                 with {given}; record the one that drew them with `air2-train record-air`",
+                self.name, self.version
+            ))),
+            Some(p) if *p != given => Err(ContractError::Mismatch(format!(
+                "re-rasterized AIR² `{}` {} was trained on images drawn by {p}, not by {given}",
+                self.name, self.version
+            ))),
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// `bytes` with this metadata in place of its own, unchecked against it.
+    fn replace_in_onnx(&self, bytes: &[u8]) -> Result<Vec<u8>, ContractError> {
         use prost::Message;
         self.check()?;
         let mut model =
@@ -240,11 +418,31 @@ impl ModelMetadata {
             return mismatch("an AIR model has no joint decoding".into());
         }
         match (self.kind, self.raster_mode) {
-            (ModelKind::Air2, None) => mismatch("an AIR² model must say its raster_mode".into()),
-            (ModelKind::Air, Some(_)) => mismatch("an AIR model has no raster_mode".into()),
-            _ => Ok(()),
+            (ModelKind::Air2, None) => return mismatch("an AIR² model must say its raster_mode".into()),
+            (ModelKind::Air, Some(_)) => return mismatch("an AIR model has no raster_mode".into()),
+            _ => {}
         }
+        if let Some(p) = &self.partner_air {
+            if self.raster_mode != Some(RasterMode::Rerasterized) {
+                return mismatch("only a re-rasterized AIR² model has a partner_air".into());
+            }
+            p.validate().map_err(ContractError::Mismatch)?;
+        }
+        Ok(())
     }
+}
+
+/// The top-level metadata fields whose JSON differs between `a` and `b`.
+fn changed_fields(a: &ModelMetadata, b: &ModelMetadata) -> Vec<String> {
+    let object = |m: &ModelMetadata| match serde_json::to_value(m) {
+        Ok(serde_json::Value::Object(o)) => o,
+        _ => unreachable!("metadata serializes to an object"),
+    };
+    let (a, b) = (object(a), object(b));
+    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter().filter(|k| a.get(*k) != b.get(*k)).cloned().collect()
 }
 
 #[cfg(test)]
@@ -333,6 +531,139 @@ mod tests {
         assert_eq!(b.metadata_props.iter().filter(|p| p.key.as_deref() == Some(METADATA_KEY)).count(), 1);
         m.decoding.temperature = -1.0;
         assert!(m.write_into_onnx(DEFAULT_AIR2).is_err(), "what the server would refuse is never written");
+    }
+
+    #[test]
+    fn write_into_onnx_refuses_to_change_what_the_graph_bakes_in() {
+        use crate::service::server::DEFAULT_AIR2;
+        let shipped = ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap();
+        let refused = |m: &ModelMetadata| m.write_into_onnx(DEFAULT_AIR2).unwrap_err().to_string();
+        let mut m = shipped.clone();
+        m.anchors.vehicle = m.anchors.cyclist.clone();
+        assert!(refused(&m).contains("refusing to change anchors"), "{}", refused(&m));
+        let mut m = shipped.clone();
+        m.raster.pixels_per_metre *= 2.0;
+        assert!(refused(&m).contains("refusing to change raster"), "{}", refused(&m));
+        let mut m = shipped.clone();
+        m.raster_mode = Some(RasterMode::Green);
+        m.partner_air = None;
+        let e = refused(&m);
+        assert!(e.contains("partner_air") && e.contains("raster_mode"), "{e}");
+        let mut m = shipped.clone();
+        (m.kind, m.raster_mode, m.decoding, m.partner_air) = (ModelKind::Air, None, Decoding::default(), None);
+        assert!(refused(&m).contains("kind"), "{}", refused(&m));
+        let mut m = shipped.clone();
+        m.name = "someone-else".into();
+        assert!(refused(&m).contains("refusing to change name"));
+        let mut m = shipped.clone();
+        m.partner_air.as_mut().expect("the shipped AIR² records its AIR").version = "other".into();
+        assert!(refused(&m).contains("refusing to change partner_air"));
+        // What the server checks first is still checked first.
+        let m = ModelMetadata { num_anchors: 16, ..shipped.clone() };
+        assert!(refused(&m).contains("K=16"));
+        // Decoding, version and provenance may change.
+        let mut m = shipped.clone();
+        m.decoding = Decoding { temperature: 3.0, collision_penalty: 0.1 };
+        m.version = "recalibrated".into();
+        m.training = serde_json::json!({ "note": "refit" });
+        assert_eq!(ModelMetadata::from_onnx(&m.write_into_onnx(DEFAULT_AIR2).unwrap()).unwrap(), m);
+        // A file without a contract has nothing to keep: refused.
+        let bare = crate::onnx::GraphBuilder::new("g").finish("test", &[]);
+        assert!(matches!(shipped.write_into_onnx(&bare), Err(ContractError::Missing)));
+    }
+
+    #[test]
+    fn a_rerasterized_air2_runs_only_with_the_air_that_drew_its_images() {
+        use crate::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+        let joint = ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap();
+        let air = ModelMetadata::from_onnx(DEFAULT_AIR).unwrap();
+        let sha = sha256_hex(DEFAULT_AIR);
+        assert_eq!(joint.partner_air, Some(AirIdentity::new(&air, &sha)), "the shipped pair belongs together");
+        joint.check_partner_air(&air, &sha).unwrap();
+        joint.check_partner_air(&air, &sha.to_ascii_uppercase()).unwrap();
+
+        let refused =
+            |j: &ModelMetadata, a: &ModelMetadata, sha: &str| j.check_partner_air(a, sha).unwrap_err().to_string();
+        let other_sha = sha256_hex(b"another file");
+        let e = refused(&joint, &air, &other_sha);
+        assert!(e.contains(&sha) && e.contains(&other_sha) && e.contains("air2-joint"), "names both: {e}");
+        let newer = ModelMetadata { version: "2027-01-01".into(), ..air.clone() };
+        let e = refused(&joint, &newer, &sha);
+        assert!(e.contains("version 2026-12-12 ") && e.contains("version 2027-01-01 "), "{e}");
+        let renamed = ModelMetadata { name: "other-air".into(), ..air.clone() };
+        assert!(refused(&joint, &renamed, &sha).contains("`other-air`"));
+        let unrecorded = ModelMetadata { partner_air: None, ..joint.clone() };
+        let e = refused(&unrecorded, &air, &sha);
+        assert!(e.contains("records no AIR model") && e.contains(&sha) && e.contains("record-air"), "{e}");
+        assert!(refused(&joint, &joint, &sha).contains("not an AIR model"));
+
+        // Green mode and AIR models depend on no particular AIR.
+        let green = ModelMetadata { raster_mode: Some(RasterMode::Green), partner_air: None, ..joint.clone() };
+        green.check_partner_air(&newer, &other_sha).unwrap();
+        air.check_partner_air(&newer, &other_sha).unwrap();
+    }
+
+    #[test]
+    fn partner_air_belongs_to_rerasterized_air2_and_names_a_file() {
+        let id = AirIdentity { name: "a".into(), version: "1".into(), sha256: sha256_hex(b"a") };
+        let mut rr = ModelMetadata::new(ModelKind::Air2, "t", "1", RasterConfig::default(), anchors());
+        rr.raster_mode = Some(RasterMode::Rerasterized);
+        assert!(!rr.to_json().contains("partner_air"), "absent, it is not written");
+        rr.set_partner_air(id.clone()).unwrap();
+        assert_eq!(ModelMetadata::from_json(Some(&rr.to_json())).unwrap(), rr);
+        rr.set_partner_air(id.clone()).expect("the same record again is kept");
+        let other = AirIdentity { version: "2".into(), ..id.clone() };
+        assert!(rr.set_partner_air(other).unwrap_err().to_string().contains("already records"));
+
+        let refused = |m: &ModelMetadata| m.check().unwrap_err().to_string();
+        let green = ModelMetadata { raster_mode: Some(RasterMode::Green), ..rr.clone() };
+        assert!(refused(&green).contains("only a re-rasterized AIR²"));
+        let mut air = ModelMetadata::new(ModelKind::Air, "t", "1", RasterConfig::default(), anchors());
+        air.partner_air = Some(id.clone());
+        assert!(refused(&air).contains("only a re-rasterized AIR²"));
+        for bad in ["abc".to_string(), sha256_hex(b"a").to_ascii_uppercase(), "g".repeat(64)] {
+            let m = ModelMetadata { partner_air: Some(AirIdentity { sha256: bad, ..id.clone() }), ..rr.clone() };
+            assert!(refused(&m).contains("64 lowercase hex"));
+        }
+        let mut plain = ModelMetadata::new(ModelKind::Air2, "t", "1", RasterConfig::default(), anchors());
+        plain.raster_mode = Some(RasterMode::Green);
+        assert!(plain.set_partner_air(id).unwrap_err().to_string().contains("not a re-rasterized"));
+        assert_eq!(sha256_hex(b"abc"), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+    }
+
+    #[test]
+    fn record_partner_air_adds_only_the_record_and_the_version() {
+        use crate::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+        use prost::Message;
+        let shipped = ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap();
+        // The shipped model as it was before the record existed.
+        let mut old = shipped.clone();
+        old.partner_air = None;
+        let old_bytes = old.replace_in_onnx(DEFAULT_AIR2).unwrap();
+        let recorded = ModelMetadata::record_partner_air(&old_bytes, DEFAULT_AIR, "v-next").unwrap();
+        let got = ModelMetadata::from_onnx(&recorded).unwrap();
+        assert_eq!(got.partner_air, Some(AirIdentity::of_onnx(DEFAULT_AIR).unwrap()));
+        assert_eq!(ModelMetadata { partner_air: None, version: old.version.clone(), ..got.clone() }, old);
+        let graph = |b: &[u8]| crate::proto::onnx::ModelProto::decode(b).unwrap().graph;
+        assert_eq!(graph(&recorded), graph(DEFAULT_AIR2), "weights and graph untouched");
+        // Again with the same AIR: kept; with another AIR: refused.
+        ModelMetadata::record_partner_air(&recorded, DEFAULT_AIR, "v-next").unwrap();
+        let mut air = ModelMetadata::from_onnx(DEFAULT_AIR).unwrap();
+        air.version = "retrained".into();
+        let other_air = air.write_into_onnx(DEFAULT_AIR).unwrap();
+        let e = ModelMetadata::record_partner_air(&recorded, &other_air, "v").unwrap_err().to_string();
+        assert!(e.contains("already records"), "{e}");
+        // An AIR that cannot draw its images, an AIR² in its place, a green AIR².
+        air.raster.pixels_per_metre *= 2.0;
+        let other_raster = air.replace_in_onnx(DEFAULT_AIR).unwrap();
+        let e = ModelMetadata::record_partner_air(&old_bytes, &other_raster, "v").unwrap_err().to_string();
+        assert!(e.contains("raster config"), "{e}");
+        let e = ModelMetadata::record_partner_air(&old_bytes, DEFAULT_AIR2, "v").unwrap_err().to_string();
+        assert!(e.contains("not an AIR model"), "{e}");
+        let green = ModelMetadata { raster_mode: Some(RasterMode::Green), ..old.clone() };
+        let green = green.replace_in_onnx(DEFAULT_AIR2).unwrap();
+        let e = ModelMetadata::record_partner_air(&green, DEFAULT_AIR, "v").unwrap_err().to_string();
+        assert!(e.contains("not a re-rasterized"), "{e}");
     }
 
     #[test]

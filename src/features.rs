@@ -232,6 +232,7 @@ mod tests {
             signals: vec![],
             objects_of_interest: vec![],
             tracks_to_predict: vec![],
+            implausible: vec![],
         }
     }
 

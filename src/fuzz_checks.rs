@@ -32,6 +32,7 @@ use crate::contract::{ModelMetadata, RasterMode};
 use crate::inference::{AirSpec, JointSpec, Outputs, Rows};
 use crate::proto::air2::v1 as api;
 use crate::proto::waymo::Scenario;
+use crate::raster::DrawBudget;
 use crate::scene::{FUTURE_STEPS, Limits, Scene, womd_to_snapshot};
 use crate::service::pipeline::{prepare_interaction, prepare_motion, rerasterize};
 use crate::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
@@ -80,19 +81,21 @@ pub fn request(data: &[u8]) -> bool {
     let mut valid = false;
     let s = &*SPECS;
     let seed = data.first().copied().unwrap_or(0);
+    // The server's budget: whatever the bytes, an image's work is bounded.
+    let budget = DrawBudget::new(crate::raster::DEFAULT_MAX_DRAWN_PIXELS, None);
     for joint in [&s.green, &s.rerasterized] {
-        let Ok(p) = prepare_interaction(&req, &s.air, joint, &s.limits) else { continue };
+        let Ok(p) = prepare_interaction(data, &s.air, joint, &s.limits, &budget) else { continue };
         valid = true;
         check_rows(&p.rows, 2);
         let rows = if joint.raster_mode() == RasterMode::Rerasterized {
-            let rows = rerasterize(&s.air, joint, &p.scene, p.pair, &p.bases, &outputs(2, seed, false))
+            let rows = rerasterize(&s.air, joint, &p.scene, p.pair, &p.bases, &outputs(2, seed, false), &budget)
                 .expect("a validated pair re-rasterizes");
             check_rows(&rows, 2);
             rows
         } else {
             p.rows
         };
-        let prediction = joint.decode(&p.scene, p.pair, &[outputs(rows.n, seed, true)], 6);
+        let prediction = joint.decode(&p.scene, p.pair, &[outputs(rows.n, seed, true)], p.num_modes);
         assert!(!prediction.modes.is_empty());
         for w in prediction.modes.windows(2) {
             assert!(w[0].confidence >= w[1].confidence, "joint modes out of order");
@@ -103,9 +106,9 @@ pub fn request(data: &[u8]) -> bool {
         }
     }
     let motion = api::PredictMotionRequest { scene: req.scene.clone(), agent_ids: req.agent_ids.clone(), max_modes: 0 };
-    if let Ok((_, targets, chunks)) = prepare_motion(&motion, &s.air, &s.limits, 64, 8) {
-        assert_eq!(chunks.iter().map(|c| c.n).sum::<usize>(), targets.len());
-        for c in &chunks {
+    if let Ok(p) = prepare_motion(&motion.encode_to_vec(), &s.air, &s.limits, 64, 8, &budget) {
+        assert_eq!(p.chunks.iter().map(|c| c.n).sum::<usize>(), p.targets.len());
+        for c in &p.chunks {
             check_rows(c, c.n);
         }
     }

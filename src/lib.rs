@@ -13,6 +13,7 @@
 //! scenes with the official WOMD interaction metrics.
 
 pub mod anchors;
+pub mod cancel;
 pub mod contract;
 pub mod features;
 pub mod fixture;

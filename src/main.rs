@@ -192,6 +192,8 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(a) = args.metrics_addr {
         cfg.server.metrics_addr = a;
     }
+    // The flags override validated values: check them again.
+    cfg.validate()?;
     init_logging(&cfg.logging);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     runtime.block_on(async {

@@ -16,12 +16,23 @@
 //! Speed: the map is culled by feature bounds against the view, segments are
 //! batched into one path per colour, and each history frame's boxes are one
 //! fill per colour, so a WOMD-sized scene costs a few dozen draw calls.
+//!
+//! Work: what an image costs is bounded by the image, not by the request. A
+//! snapshot may carry a million map points, and a lane zig-zagging across the
+//! view plots hundreds of pixels per point (seconds per image), so every
+//! plotted pixel is counted against a [`DrawBudget`]: past its `max_pixels`
+//! the image is refused ([`RasterError::TooMuchToDraw`]) within one more
+//! segment, and its cancel flag is polled inside the drawing loops, every few
+//! thousand pixels or segments. Segments are clipped to the view before they
+//! are walked, so only what can show is counted. Real WOMD scenes plot a small
+//! fraction of [`DEFAULT_MAX_DRAWN_PIXELS`].
 
 use serde::{Deserialize, Serialize};
 use tiny_skia::{FillRule, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
+use crate::cancel::Cancel;
 use crate::scene::{
-    Bounds, FUTURE_STEPS, FeatureKind, HISTORY_STEPS, LaneType, RoadEdgeType, Scene, SignalState, State,
+    Bounds, FUTURE_STEPS, FeatureKind, HISTORY_STEPS, LaneType, RoadEdgeType, Scene, Signal, SignalState, State,
 };
 
 pub type Rgb = [u8; 3];
@@ -152,6 +163,54 @@ pub enum RasterError {
     InvalidCurrentState(i64),
     #[error("overlay trajectory has {got} points, expected {FUTURE_STEPS}")]
     OverlayLength { got: usize },
+    #[error("drawing was cancelled")]
+    Cancelled,
+    /// `pixels` is the count when drawing stopped: past `limit` by at most
+    /// one segment, disc or box.
+    #[error(
+        "the map features and agents in agent {agent_id}'s view would draw more than {limit} pixels \
+         (stopped at {pixels}); send only the map around the agents"
+    )]
+    TooMuchToDraw { agent_id: i64, pixels: u64, limit: u64 },
+}
+
+/// The pixels one image may plot by default: about 10 times the most that
+/// any predictable agent's image of the real WOMD scenes in ../shared/womd
+/// plots (`measure_pixels_drawn_by_real_scenes` below), and 14 image areas,
+/// so no real scene comes near it, while a lane zig-zagging across the view
+/// is refused after a few thousand of its segments. An overlay in the
+/// default configuration (15 segments of 2 px) cannot reach it.
+pub const DEFAULT_MAX_DRAWN_PIXELS: u64 = 1_400_000;
+
+/// The work one image may cost: pixels plotted (each step along a line; for
+/// a stop sign's disc, an agent's box or an overlay stroke, the pixels it
+/// can cover in the image), and a flag that stops the drawing once nobody
+/// waits for it. `max_pixels` applies to each call on its own.
+#[derive(Clone, Debug)]
+pub struct DrawBudget {
+    pub max_pixels: u64,
+    pub cancel: Option<Cancel>,
+}
+
+impl DrawBudget {
+    /// No limit and no flag: what [`Rasterizer::render`] and
+    /// [`Rasterizer::overlay`] draw with, for the trainer's own scenes.
+    pub const UNLIMITED: DrawBudget = DrawBudget { max_pixels: u64::MAX, cancel: None };
+
+    pub fn new(max_pixels: u64, cancel: Option<Cancel>) -> Self {
+        Self { max_pixels, cancel }
+    }
+
+    pub fn unlimited() -> Self {
+        Self::UNLIMITED
+    }
+}
+
+impl Default for DrawBudget {
+    /// [`DEFAULT_MAX_DRAWN_PIXELS`], not cancellable.
+    fn default() -> Self {
+        Self::new(DEFAULT_MAX_DRAWN_PIXELS, None)
+    }
 }
 
 impl RasterConfig {
@@ -352,32 +411,45 @@ impl Rasterizer {
     }
 
     /// The base image of `agent`. `partner`, if given, is drawn green too
-    /// (AIR²'s "green" interaction input).
+    /// (AIR²'s "green" interaction input). Unbounded: for scenes the caller
+    /// trusts; requests go through [`Rasterizer::render_within`].
     pub fn render(&self, scene: &Scene, agent: usize, partner: Option<usize>) -> Result<Raster, RasterError> {
+        self.render_within(scene, agent, partner, &DrawBudget::UNLIMITED)
+    }
+
+    /// [`Rasterizer::render`] within `budget`: the same pixels, or
+    /// [`RasterError::TooMuchToDraw`] / [`RasterError::Cancelled`] once the
+    /// budget is spent or its flag is up.
+    pub fn render_within(
+        &self,
+        scene: &Scene,
+        agent: usize,
+        partner: Option<usize>,
+        budget: &DrawBudget,
+    ) -> Result<Raster, RasterError> {
+        self.render_metered(scene, agent, partner, &mut Meter::new(budget))
+    }
+
+    fn render_metered(
+        &self,
+        scene: &Scene,
+        agent: usize,
+        partner: Option<usize>,
+        meter: &mut Meter,
+    ) -> Result<Raster, RasterError> {
         let view = self.view(scene, agent)?;
         if let Some(p) = partner {
             scene.agents.get(p).ok_or(RasterError::NoSuchAgent(p))?;
         }
+        let agent_id = scene.agents[agent].id;
+        meter.poll().map_err(|s| meter.error(s, agent_id))?;
         let (w, h) = (self.config.width, self.config.height);
         let mut road = Pixmap::new(w, h).expect("validated size");
         road.fill(tiny_skia::Color::BLACK);
-        self.draw_road(&mut road, scene, &view);
+        self.draw_road(&mut road, scene, &view, meter).map_err(|s| meter.error(s, agent_id))?;
         let mut agents = Pixmap::new(w, h).expect("validated size");
-        self.draw_agents(&mut agents, scene, &view, agent, partner);
-        // Per channel: where the agent layer is non-zero it replaces the road.
-        // The agent layer is premultiplied on transparent black, so its RGB is
-        // exactly what AIR's layer drawn on a black canvas holds.
-        for (r, a) in road.data_mut().chunks_exact_mut(4).zip(agents.data().chunks_exact(4)) {
-            // Premultiplied: zero alpha means all channels are zero.
-            if a[3] == 0 {
-                continue;
-            }
-            for c in 0..3 {
-                if a[c] != 0 {
-                    r[c] = a[c];
-                }
-            }
-        }
+        self.draw_agents(&mut agents, scene, &view, agent, partner, meter).map_err(|s| meter.error(s, agent_id))?;
+        replace_where_drawn(road.data_mut(), agents.data());
         Ok(Raster { pixmap: road })
     }
 
@@ -391,10 +463,37 @@ impl Rasterizer {
         agent: usize,
         trajectory: &[[f64; 2]],
     ) -> Result<Raster, RasterError> {
+        self.overlay_within(base, scene, agent, trajectory, &DrawBudget::UNLIMITED)
+    }
+
+    /// [`Rasterizer::overlay`] within `budget`. Each segment is charged the
+    /// pixels its stroke can cover in the image.
+    pub fn overlay_within(
+        &self,
+        base: &Raster,
+        scene: &Scene,
+        agent: usize,
+        trajectory: &[[f64; 2]],
+        budget: &DrawBudget,
+    ) -> Result<Raster, RasterError> {
+        self.overlay_metered(base, scene, agent, trajectory, &mut Meter::new(budget))
+    }
+
+    fn overlay_metered(
+        &self,
+        base: &Raster,
+        scene: &Scene,
+        agent: usize,
+        trajectory: &[[f64; 2]],
+        meter: &mut Meter,
+    ) -> Result<Raster, RasterError> {
         if trajectory.len() != FUTURE_STEPS {
             return Err(RasterError::OverlayLength { got: trajectory.len() });
         }
         let view = self.view(scene, agent)?;
+        let agent_id = scene.agents[agent].id;
+        meter.poll().map_err(|s| meter.error(s, agent_id))?;
+        let (w, h) = (self.config.width, self.config.height);
         let stride = self.config.overlay_stride;
         let pts: Vec<(f32, f32)> =
             trajectory.iter().skip(stride - 1).step_by(stride).map(|&[x, y]| view.to_pixel(x, y)).collect();
@@ -402,9 +501,17 @@ impl Rasterizer {
         let stroke = Stroke { width: self.config.overlay_line_width, ..Stroke::default() };
         for i in (0..pts.len().saturating_sub(1)).rev() {
             let (a, b) = (pts[i], pts[i + 1]);
-            if !segment_may_show(a, b, self.config.width, self.config.height, stroke.width) {
+            if !segment_may_show(a, b, w, h, stroke.width) {
                 continue;
             }
+            // A stroke covers its length by its width, plus a pixel of
+            // anti-aliasing around; a straight segment crosses the image
+            // over its diagonal at most.
+            let pad = 0.5 * stroke.width + 1.0;
+            let reach = (a.0 - b.0).hypot(a.1 - b.1).min((w as f32).hypot(h as f32)) + 2.0 * pad;
+            let bbox =
+                clipped_area((a.0.min(b.0) - pad, a.0.max(b.0) + pad), (a.1.min(b.1) - pad, a.1.max(b.1) + pad), w, h);
+            meter.charge(bbox.min((reach * 2.0 * pad).ceil() as u64)).map_err(|s| meter.error(s, agent_id))?;
             let mut pb = PathBuilder::new();
             pb.move_to(a.0, a.1);
             pb.line_to(b.0, b.1);
@@ -442,34 +549,47 @@ impl Rasterizer {
         }
     }
 
-    fn draw_road(&self, pixmap: &mut Pixmap, scene: &Scene, view: &View) {
+    fn draw_road(&self, pixmap: &mut Pixmap, scene: &Scene, view: &View, meter: &mut Meter) -> Result<(), Stop> {
         let (w, h) = (self.config.width, self.config.height);
         let cull = view.world_bounds(w, h, 3.0);
         let mut stop_signs = PathBuilder::new();
         let radius = self.config.stop_sign_radius * self.config.pixels_per_metre;
-        let mut lines = LinePainter { data: pixmap.data_mut(), width: w as i32, height: h as i32, colour: [0; 3] };
+        let signals = SignalTable::new(&scene.signals);
+        let mut lines =
+            LinePainter { data: pixmap.data_mut(), width: w as i32, height: h as i32, colour: [0; 3], meter };
         for f in &scene.map_features {
             if !f.bounds.intersects(&cull) {
                 continue;
             }
             if f.kind == FeatureKind::StopSign {
                 let (c, r) = view.to_pixel(f.points[0][0], f.points[0][1]);
+                let reach = radius + 1.0;
+                lines.meter.charge(clipped_area((c - reach, c + reach), (r - reach, r + reach), w, h))?;
                 stop_signs.push_circle(c, r, radius);
                 continue;
             }
             let signal = match f.kind {
-                FeatureKind::Lane(_) => scene.signals.iter().find(|s| s.lane_id == f.id).map(|s| s.state),
+                FeatureKind::Lane(_) => signals.get(f.id),
                 _ => None,
             };
             lines.colour = self.lane_colour(f.kind, signal);
-            lines.polyline(f.points.iter().map(|&[x, y]| view.to_pixel(x, y)), f.kind.is_polygon());
+            lines.polyline(f.points.iter().map(|&[x, y]| view.to_pixel(x, y)), f.kind.is_polygon())?;
         }
         if let Some(path) = stop_signs.finish() {
             pixmap.fill_path(&path, &paint(self.config.palette.stop_sign, 1.0), FillRule::Winding, PIXEL_CENTRES, None);
         }
+        Ok(())
     }
 
-    fn draw_agents(&self, pixmap: &mut Pixmap, scene: &Scene, view: &View, agent: usize, partner: Option<usize>) {
+    fn draw_agents(
+        &self,
+        pixmap: &mut Pixmap,
+        scene: &Scene,
+        view: &View,
+        agent: usize,
+        partner: Option<usize>,
+        meter: &mut Meter,
+    ) -> Result<(), Stop> {
         let cfg = &self.config;
         let (w, h) = (cfg.width, cfg.height);
         let k = cfg.pixels_per_metre;
@@ -494,6 +614,13 @@ impl Rasterizer {
                 if c + reach < 0.0 || r + reach < 0.0 || c - reach > w as f32 || r - reach > h as f32 {
                     continue;
                 }
+                // The box and a pixel around it, or its clipped bounding
+                // square where less. Not the square alone: it is 3 times a
+                // car's area and more a truck's, and a real scene draws
+                // a thousand boxes and more (11 frames of ~100 agents).
+                let area = (s.length * k + 2.0) * (s.width * k + 2.0);
+                let bbox = clipped_area((c - reach, c + reach), (r - reach, r + reach), w, h);
+                meter.charge(bbox.min(area.ceil() as u64))?;
                 let pb = if green(i) { &mut own } else { &mut others };
                 add_box(pb, view, s, k);
             }
@@ -503,6 +630,112 @@ impl Rasterizer {
                     paint.anti_alias = cfg.agent_anti_alias;
                     pixmap.fill_path(&path, &paint, FillRule::Winding, PIXEL_CENTRES, None);
                 }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Each lane's signal, found by lane id: built once per image, so thousands
+/// of lanes against thousands of signals cost a sort and a binary search
+/// each, not their product.
+struct SignalTable(Vec<(i64, SignalState)>);
+
+impl SignalTable {
+    fn new(signals: &[Signal]) -> Self {
+        let mut v: Vec<(i64, SignalState)> = signals.iter().map(|s| (s.lane_id, s.state)).collect();
+        // A stable sort and `dedup` (which keeps the first of a run) leave the
+        // first signal listed for a lane: what a linear search finds.
+        v.sort_by_key(|&(id, _)| id);
+        v.dedup_by_key(|&mut (id, _)| id);
+        Self(v)
+    }
+
+    fn get(&self, lane_id: i64) -> Option<SignalState> {
+        self.0.binary_search_by_key(&lane_id, |&(id, _)| id).ok().map(|i| self.0[i].1)
+    }
+}
+
+/// Why a metered drawing stopped.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Stop {
+    Cancelled,
+    TooMuch,
+}
+
+/// Units of work (pixels plotted, plus one per segment or shape; a polyline's
+/// points) between two looks at the cancel flag: a relaxed atomic load each
+/// few microseconds.
+const POLL_EVERY: u64 = 4096;
+
+/// Counts an image's pixels against its [`DrawBudget`].
+struct Meter<'a> {
+    drawn: u64,
+    limit: u64,
+    cancel: Option<&'a Cancel>,
+    until_poll: u64,
+}
+
+impl<'a> Meter<'a> {
+    fn new(budget: &'a DrawBudget) -> Self {
+        Self { drawn: 0, limit: budget.max_pixels, cancel: budget.cancel.as_ref(), until_poll: POLL_EVERY }
+    }
+
+    /// Called before drawing what plots `pixels`, so an image is refused
+    /// before the segment or shape that would take it past the limit. The
+    /// extra unit per call is the call's own work, so thousands of shapes of
+    /// no pixels poll the flag too.
+    #[inline]
+    fn charge(&mut self, pixels: u64) -> Result<(), Stop> {
+        self.drawn = self.drawn.saturating_add(pixels);
+        if self.drawn > self.limit {
+            return Err(Stop::TooMuch);
+        }
+        let work = pixels.saturating_add(1);
+        if work < self.until_poll {
+            self.until_poll -= work;
+            return Ok(());
+        }
+        self.until_poll = POLL_EVERY;
+        self.poll()
+    }
+
+    fn poll(&self) -> Result<(), Stop> {
+        match self.cancel {
+            Some(c) if c.is_cancelled() => Err(Stop::Cancelled),
+            _ => Ok(()),
+        }
+    }
+
+    fn error(&self, stop: Stop, agent_id: i64) -> RasterError {
+        match stop {
+            Stop::Cancelled => RasterError::Cancelled,
+            Stop::TooMuch => RasterError::TooMuchToDraw { agent_id, pixels: self.drawn, limit: self.limit },
+        }
+    }
+}
+
+/// Pixels of the box `cols` x `rows` (pixel coordinates) inside a `w` x `h`
+/// image, rounded up: what a fill of a shape within it can touch.
+fn clipped_area(cols: (f32, f32), rows: (f32, f32), w: u32, h: u32) -> u64 {
+    let extent = |(lo, hi): (f32, f32), n: u32| (hi.min(n as f32) - lo.max(0.0)).max(0.0).ceil() as u64;
+    extent(cols, w) * extent(rows, h)
+}
+
+/// Per channel: where the agent layer is non-zero it replaces the road.
+/// The agent layer is premultiplied on transparent black, so its RGB is
+/// exactly what AIR's layer drawn on a black canvas holds. Not inlined: in
+/// the metered drawing around it this loop compiled a third slower.
+#[inline(never)]
+fn replace_where_drawn(road: &mut [u8], agents: &[u8]) {
+    for (r, a) in road.chunks_exact_mut(4).zip(agents.chunks_exact(4)) {
+        // Premultiplied: zero alpha means all channels are zero.
+        if a[3] == 0 {
+            continue;
+        }
+        for c in 0..3 {
+            if a[c] != 0 {
+                r[c] = a[c];
             }
         }
     }
@@ -540,14 +773,15 @@ fn segment_may_show(a: (f32, f32), b: (f32, f32), w: u32, h: u32, pad: f32) -> b
 /// hairline stroker because that one runs its general blending pipeline per
 /// pixel: on the real WOMD scene it cost ~1 ms of a 1.4 ms raster, this
 /// costs a small fraction of it (benches/raster.rs).
-struct LinePainter<'a> {
+struct LinePainter<'a, 'm, 'c> {
     data: &'a mut [u8],
     width: i32,
     height: i32,
     colour: Rgb,
+    meter: &'m mut Meter<'c>,
 }
 
-impl LinePainter<'_> {
+impl LinePainter<'_, '_, '_> {
     #[inline]
     fn plot(&mut self, x: i32, y: i32, coverage: f32) {
         if x < 0 || y < 0 || x >= self.width || y >= self.height || coverage <= 0.0 {
@@ -563,7 +797,7 @@ impl LinePainter<'_> {
 
     /// Draws one segment; `with_end` false leaves out the pixel of its end
     /// point, so joined segments do not blend their shared pixel twice.
-    fn segment(&mut self, a: (f32, f32), b: (f32, f32), with_end: bool) {
+    fn segment(&mut self, a: (f32, f32), b: (f32, f32), with_end: bool) -> Result<(), Stop> {
         let (mut x0, mut y0, mut x1, mut y1) = (a.0, a.1, b.0, b.1);
         let steep = (y1 - y0).abs() > (x1 - x0).abs();
         if steep {
@@ -582,7 +816,26 @@ impl LinePainter<'_> {
         }
         let (major, minor) = if steep { (self.height, self.width) } else { (self.width, self.height) };
         let gradient = if x1 - x0 > 1e-6 { (y1 - y0) / (x1 - x0) } else { 0.0 };
-        for x in from.max(0)..=to.min(major - 1) {
+        let (mut lo, mut hi) = (from.max(0), to.min(major - 1));
+        // Short segments (most of a map's) are walked whole: clipping costs
+        // two divisions, more than the few steps it could save.
+        if hi > lo + 16 && gradient != 0.0 {
+            // Only steps whose row lands in [-1, minor) plot anything: solve
+            // the line for the steps a margin outside those rows. The margin
+            // covers the f32 rounding of the loop's own `y` at these
+            // magnitudes (a few ulps of the largest coordinate), so the
+            // pixels are exactly those of walking the whole major span.
+            let margin = 2.0 + 1e-6 * (x0.abs() + x1.abs() + y0.abs() + y1.abs());
+            let at = |row: f32| x0 + (row - y0) / gradient;
+            let (p, q) = (at(-1.0 - margin), at(minor as f32 + margin));
+            let (p, q) = if p <= q { (p, q) } else { (q, p) };
+            if p.is_finite() && q.is_finite() {
+                lo = lo.max((p.floor() as i32).saturating_sub(1));
+                hi = hi.min((q.ceil() as i32).saturating_add(1));
+            }
+        }
+        self.meter.charge((i64::from(hi) - i64::from(lo) + 1).max(0) as u64)?;
+        for x in lo..=hi {
             let y = y0 + gradient * (x as f32 - x0);
             let yf = y.floor();
             let (yi, f) = (yf as i32, y - yf);
@@ -597,11 +850,12 @@ impl LinePainter<'_> {
                 self.plot(x, yi + 1, f);
             }
         }
+        Ok(())
     }
 
     /// Draws a polyline (closed: back to its first point), skipping segments
     /// wholly off one side of the image.
-    fn polyline(&mut self, pts: impl Iterator<Item = (f32, f32)>, closed: bool) {
+    fn polyline(&mut self, pts: impl Iterator<Item = (f32, f32)>, closed: bool) -> Result<(), Stop> {
         let (w, h) = (self.width as f32 + 2.0, self.height as f32 + 2.0);
         let off = |a: (f32, f32), b: (f32, f32)| {
             (a.0 < -2.0 && b.0 < -2.0) || (a.1 < -2.0 && b.1 < -2.0) || (a.0 > w && b.0 > w) || (a.1 > h && b.1 > h)
@@ -610,32 +864,302 @@ impl LinePainter<'_> {
         // of visible segments includes its end pixel.
         let mut pending: Option<((f32, f32), (f32, f32))> = None;
         let (mut first, mut prev, mut count) = (None, None, 0);
-        let step = |this: &mut Self, pending: &mut Option<_>, a, b| {
+        let step = |this: &mut Self, pending: &mut Option<_>, a, b| -> Result<(), Stop> {
             if off(a, b) {
                 if let Some((s, e)) = pending.take() {
-                    this.segment(s, e, true);
+                    this.segment(s, e, true)?;
                 }
             } else if let Some((s, e)) = pending.replace((a, b)) {
-                this.segment(s, e, false);
+                this.segment(s, e, false)?;
             }
+            Ok(())
         };
         for p in pts {
             count += 1;
+            // Points off the image plot nothing but still cost a transform
+            // and a test each: a million of them take milliseconds.
+            if count % POLL_EVERY as usize == 0 {
+                self.meter.poll()?;
+            }
             match prev {
                 None => first = Some(p),
-                Some(a) => step(self, &mut pending, a, p),
+                Some(a) => step(self, &mut pending, a, p)?,
             }
             prev = Some(p);
         }
         let closing = closed && count > 2 && first != prev;
         if let (true, Some(a), Some(b)) = (closing, prev, first) {
-            step(self, &mut pending, a, b);
+            step(self, &mut pending, a, b)?;
         }
         if let Some((s, e)) = pending {
             // A polygon's closing segment ends on its first, drawn, pixel.
-            self.segment(s, e, !closing);
+            self.segment(s, e, !closing)?;
         } else if let (1, Some(p)) = (count, first) {
+            self.meter.charge(1)?;
             self.plot(p.0.round() as i32, p.1.round() as i32, 1.0);
         }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::Limits;
+
+    /// The segment walk as it was before clipping to the view's rows: the
+    /// reference the clipped one must match pixel for pixel.
+    fn walk_whole_span(data: &mut [u8], width: i32, height: i32, colour: Rgb, a: (f32, f32), b: (f32, f32), end: bool) {
+        let mut meter = Meter::new(&DrawBudget::UNLIMITED);
+        let mut p = LinePainter { data, width, height, colour, meter: &mut meter };
+        let (mut x0, mut y0, mut x1, mut y1) = (a.0, a.1, b.0, b.1);
+        let steep = (y1 - y0).abs() > (x1 - x0).abs();
+        if steep {
+            std::mem::swap(&mut x0, &mut y0);
+            std::mem::swap(&mut x1, &mut y1);
+        }
+        let reversed = x0 > x1;
+        if reversed {
+            std::mem::swap(&mut x0, &mut x1);
+            std::mem::swap(&mut y0, &mut y1);
+        }
+        let (mut from, mut to) = (x0.round() as i32, x1.round() as i32);
+        if !end {
+            if reversed { from += 1 } else { to -= 1 }
+        }
+        let (major, minor) = if steep { (p.height, p.width) } else { (p.width, p.height) };
+        let gradient = if x1 - x0 > 1e-6 { (y1 - y0) / (x1 - x0) } else { 0.0 };
+        for x in from.max(0)..=to.min(major - 1) {
+            let y = y0 + gradient * (x as f32 - x0);
+            let yf = y.floor();
+            let (yi, f) = (yf as i32, y - yf);
+            if yi < -1 || yi >= minor {
+                continue;
+            }
+            if steep {
+                p.plot(yi, x, 1.0 - f);
+                p.plot(yi + 1, x, f);
+            } else {
+                p.plot(x, yi, 1.0 - f);
+                p.plot(x, yi + 1, f);
+            }
+        }
+    }
+
+    /// splitmix64 in [0, 1).
+    fn uniform(state: &mut u64) -> f64 {
+        *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = *state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    #[test]
+    fn clipping_to_the_view_plots_exactly_what_walking_the_whole_span_plots() {
+        let (w, h) = (448, 224);
+        let mut rng = 7;
+        let mut clipped_steps = 0;
+        // Scales from sub-pixel to the largest coordinates a scene may have
+        // (1e7 m at 2.5 px/m), where f32 keeps only a few bits of a pixel.
+        for scale in [0.5, 5.0, 300.0, 1e4, 1e6, 2.5e7] {
+            let mut ours = vec![0u8; 4 * w * h];
+            let mut theirs = ours.clone();
+            let mut meter = Meter::new(&DrawBudget::UNLIMITED);
+            for i in 0..4000 {
+                let mut point = |spread: f64| {
+                    let c = 224.0 + spread * (2.0 * uniform(&mut rng) - 1.0);
+                    let r = 112.0 + spread * (2.0 * uniform(&mut rng) - 1.0);
+                    (c as f32, r as f32)
+                };
+                let (a, b) = (point(scale), point(scale));
+                // Some along the axes and through the image's corners too.
+                let b = match i % 8 {
+                    0 => (a.0, b.1),
+                    1 => (b.0, a.1),
+                    2 => (a.0 + (b.1 - a.1), b.1),
+                    _ => b,
+                };
+                let colour = [(i % 251) as u8, (i * 7 % 253) as u8, (i * 13 % 255) as u8];
+                let before = meter.drawn;
+                let mut p =
+                    LinePainter { data: &mut ours, width: w as i32, height: h as i32, colour, meter: &mut meter };
+                p.segment(a, b, i % 3 != 0).unwrap();
+                walk_whole_span(&mut theirs, w as i32, h as i32, colour, a, b, i % 3 != 0);
+                let major = if (b.1 - a.1).abs() > (b.0 - a.0).abs() { h } else { w };
+                assert!(meter.drawn - before <= major as u64, "a segment walks at most the image");
+                clipped_steps += meter.drawn - before;
+            }
+            assert!(ours == theirs, "scale {scale}: clipping changed pixels");
+        }
+        assert!(clipped_steps > 0);
+    }
+
+    /// One lane of `n` points zig-zagging across the whole width of agent
+    /// 0's view, on a scene of two cars.
+    fn zigzag(n: usize) -> Scene {
+        let snapshot = crate::proto::air2::v1::Scene {
+            agents: [(1, 0.0), (2, 20.0)]
+                .map(|(id, x)| crate::proto::air2::v1::Agent {
+                    id,
+                    r#type: crate::proto::air2::v1::AgentType::Vehicle as i32,
+                    is_sdc: false,
+                    history: vec![
+                        crate::proto::air2::v1::AgentState {
+                            x,
+                            y: 0.0,
+                            heading: 0.0,
+                            velocity_x: 0.0,
+                            velocity_y: 0.0,
+                            length: 4.5,
+                            width: 2.0,
+                            valid: true,
+                        };
+                        HISTORY_STEPS
+                    ],
+                })
+                .to_vec(),
+            ..Default::default()
+        };
+        let mut s = Scene::from_snapshot(&snapshot, &Limits::default(), "scene").unwrap();
+        let view = Rasterizer::new(RasterConfig::default()).unwrap().view(&s, 0).unwrap();
+        let points = (0..n)
+            .map(|i| {
+                let (x, y) = view.to_world(if i % 2 == 0 { 0.0 } else { 447.0 }, (i * 37 % 224) as f64);
+                [x, y]
+            })
+            .collect();
+        s.map_features.push(crate::scene::MapFeature::new(9, FeatureKind::Lane(LaneType::SurfaceStreet), points));
+        s
+    }
+
+    #[test]
+    fn a_raised_flag_stops_a_polyline_within_one_poll_interval() {
+        let s = zigzag(1_000_000);
+        let r = Rasterizer::new(RasterConfig::default()).unwrap();
+        let view = r.view(&s, 0).unwrap();
+        let cancel = Cancel::new();
+        cancel.cancel();
+        let budget = DrawBudget::new(u64::MAX, Some(cancel));
+        let mut meter = Meter::new(&budget);
+        let mut data = vec![0u8; 4 * 448 * 224];
+        let mut lines = LinePainter { data: &mut data, width: 448, height: 224, colour: [255; 3], meter: &mut meter };
+        // Straight into the feature's loop, past the checks before drawing.
+        let f = &s.map_features[0];
+        let got = lines.polyline(f.points.iter().map(|&[x, y]| view.to_pixel(x, y)), false);
+        assert_eq!(got, Err(Stop::Cancelled));
+        assert!(meter.drawn <= POLL_EVERY + 448, "stopped after {} pixels", meter.drawn);
+    }
+
+    #[test]
+    fn the_signal_table_finds_the_first_signal_listed_for_each_lane() {
+        use SignalState::*;
+        let states = [Stop, Caution, Go, ArrowStop, Unknown];
+        let mut rng = 3;
+        for len in [0, 1, 2, 7, 100, 4096] {
+            let signals: Vec<Signal> = (0..len)
+                .map(|i| Signal {
+                    // Few distinct ids, so most lanes have several signals.
+                    lane_id: (uniform(&mut rng) * (len as f64 / 3.0 + 1.0)) as i64 - 5,
+                    state: states[i % states.len()],
+                })
+                .collect();
+            let table = SignalTable::new(&signals);
+            for id in -10..len as i64 {
+                let linear = signals.iter().find(|s| s.lane_id == id).map(|s| s.state);
+                assert_eq!(table.get(id), linear, "lane {id} of {len} signals");
+            }
+        }
+    }
+
+    /// What one image's drawing counts.
+    struct Drawn {
+        agent_id: i64,
+        /// The whole base image.
+        total: u64,
+        /// Its map layer alone.
+        road: u64,
+        /// The overlay of the agent's constant-velocity future.
+        overlay: u64,
+    }
+
+    /// The counts of every predictable agent's images of `s`.
+    fn pixels_drawn(r: &Rasterizer, s: &Scene) -> Vec<Drawn> {
+        let mut out = Vec::new();
+        for a in 0..s.agents.len() {
+            if !s.agents[a].agent_type.is_predicted() || !s.current_state(a).valid {
+                continue;
+            }
+            let mut total = Meter::new(&DrawBudget::UNLIMITED);
+            let base = r.render_metered(s, a, None, &mut total).unwrap();
+            let mut road = Meter::new(&DrawBudget::UNLIMITED);
+            let mut pixmap = Pixmap::new(r.config.width, r.config.height).unwrap();
+            r.draw_road(&mut pixmap, s, &r.view(s, a).unwrap(), &mut road).unwrap();
+            let mut overlay = Meter::new(&DrawBudget::UNLIMITED);
+            r.overlay_metered(&base, s, a, &s.current_state(a).constant_velocity_future(), &mut overlay).unwrap();
+            out.push(Drawn { agent_id: s.agents[a].id, total: total.drawn, road: road.drawn, overlay: overlay.drawn });
+        }
+        out
+    }
+
+    fn real_scenes(file: &str) -> Option<impl Iterator<Item = Scene>> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/womd").join(file);
+        let Ok(records) = crate::tfrecord::RecordReader::open(&path) else {
+            eprintln!("skipping: {} not found", path.display());
+            return None;
+        };
+        Some(records.map(|rec| Scene::from_womd_bytes(&rec.unwrap(), &Limits::default(), "scenario").unwrap()))
+    }
+
+    /// The default leaves real scenes an order of magnitude of room (the
+    /// largest image of real-dev-62 plots about 10 times less).
+    #[test]
+    fn a_real_scene_plots_a_tenth_of_the_default_budget_or_less() {
+        let Some(scenes) = real_scenes("real-1.tfrecord") else { return };
+        let r = Rasterizer::new(RasterConfig::default()).unwrap();
+        for s in scenes {
+            for d in pixels_drawn(&r, &s) {
+                assert!(d.total <= DEFAULT_MAX_DRAWN_PIXELS / 10, "agent {} plots {}", d.agent_id, d.total);
+            }
+        }
+    }
+
+    /// What `DEFAULT_MAX_DRAWN_PIXELS` was chosen from: the pixels plotted by
+    /// every predictable agent's images of the fixtures and the real scenes.
+    /// Prints; `cargo test -p air2 --lib raster::tests::measure -- --ignored
+    /// --nocapture`.
+    #[test]
+    #[ignore = "a measurement over ../shared/womd, half a minute unoptimised"]
+    fn measure_pixels_drawn_by_real_scenes() {
+        let r = Rasterizer::new(RasterConfig::default()).unwrap();
+        let measure = |name: &str, scenes: &mut dyn Iterator<Item = Scene>| {
+            let (mut images, mut sum, mut at) = (0u64, 0u64, String::new());
+            let (mut max, mut max_road, mut max_overlay) = (0, 0, 0);
+            for (k, s) in scenes.enumerate() {
+                for d in pixels_drawn(&r, &s) {
+                    (images, sum) = (images + 1, sum + d.total);
+                    if d.total > max {
+                        (max, at) = (d.total, format!("scene {k} agent {}, map {}", d.agent_id, d.road));
+                    }
+                    (max_road, max_overlay) = (max_road.max(d.road), max_overlay.max(d.overlay));
+                }
+            }
+            eprintln!(
+                "{name}: {images} images, mean {} max {max} ({at}), max map layer {max_road}, max overlay {max_overlay}",
+                sum / images.max(1)
+            );
+            max
+        };
+        let fixture = |spec| Scene::from_womd(&crate::fixture::scenario(&spec), &Limits::default(), "s").unwrap();
+        let spec = crate::fixture::FixtureSpec::womd_sized;
+        measure("fixture womd_sized(1..=3)", &mut (1..=3).map(|k| fixture(spec(k))));
+        measure("fixture small(1)", &mut std::iter::once(fixture(crate::fixture::FixtureSpec::small(1))));
+        let mut most = 0;
+        for file in ["real-1.tfrecord", "real-dev-62.tfrecord.gz"] {
+            if let Some(mut scenes) = real_scenes(file) {
+                most = most.max(measure(file, &mut scenes));
+            }
+        }
+        eprintln!("largest real image: {most} pixels; default {DEFAULT_MAX_DRAWN_PIXELS}");
     }
 }

@@ -290,7 +290,8 @@ fn cases() -> Vec<(String, Vec<u8>, Want)> {
 
 #[test]
 fn adversarial_requests_get_clear_codes_in_bounded_time_and_memory() {
-    let mut server = start_process(&[]);
+    // The 10^6-point cases need a message limit above the default 16 MiB.
+    let mut server = start_process(&[("AIR2__SERVER__MAX_MESSAGE_BYTES", "33554432")]);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let url = format!("http://{}", server.addr);
     let channel = rt.block_on(Channel::from_shared(url.clone()).unwrap().connect()).unwrap();

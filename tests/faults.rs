@@ -19,11 +19,10 @@ use std::time::{Duration, Instant};
 use air2::contract::ModelKind;
 use air2::inference::{AirSpec, Backend, InferenceError, JointSpec, OrtBackend, Outputs, Rows, load_backend};
 use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
-use air2::proto::air2::v1::prediction_service_server::PredictionServiceServer;
 use air2::runtime::SessionOptions;
 use air2::scene::Limits;
 use air2::service::batcher::{BatchPolicy, Batcher};
-use air2::service::grpc::{Service, State};
+use air2::service::grpc::State;
 use air2::service::pipeline::{Pipeline, PipelineLimits, Served};
 use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
 use support::{womd_records, womd_request};
@@ -86,13 +85,14 @@ async fn start(fail_on: usize, policy: BatchPolicy, max_concurrent: usize, max_q
         raster_workers: 4,
         motion_chunk: 8,
         max_motion_agents: 64,
+        max_drawn_pixels: air2::raster::DEFAULT_MAX_DRAWN_PIXELS,
     };
     let state = Arc::new(State::default());
     assert!(state.pipeline.set(Arc::new(Pipeline::new(air, vec![joint], limits))).is_ok());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let service = PredictionServiceServer::new(Service::new(state.clone())).max_decoding_message_size(32 << 20);
+    let service = air2::service::grpc::routes(state.clone(), 32 << 20);
     tokio::spawn(tonic::transport::Server::builder().add_service(service).serve_with_incoming(incoming));
     let channel = Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
     Harness { channel, state, air_calls, failed_rows }

@@ -83,6 +83,7 @@ impl server::PredictionService for Fake {
             modes: (0..6).map(|k| mode(1.0 / (k as f32 + 2.0))).collect(),
             marginals: vec![],
             model: Some(api::ModelRef { name: "fake".into(), version: "0".into() }),
+            implausible_states_ignored: 0,
         }))
     }
 
@@ -102,7 +103,7 @@ impl server::PredictionService for Fake {
                 modes: vec![api::MarginalMode { confidence: 1.0, trajectory: Some(trajectory(agent_id)) }],
             })
             .collect();
-        Ok(Response::new(api::PredictMotionResponse { agents, model: None }))
+        Ok(Response::new(api::PredictMotionResponse { agents, model: None, implausible_states_ignored: 0 }))
     }
 
     async fn get_model_info(

@@ -1,10 +1,13 @@
-//! The rasterizer's conventions (DESIGN §2), checked on pixels.
+//! The rasterizer's conventions (DESIGN §2), checked on pixels, and the bound
+//! on what one image may cost.
 
 mod common;
 
+use air2::cancel::Cancel;
+use air2::fixture::{self, FixtureSpec};
 use air2::proto::air2::v1 as api;
-use air2::raster::{RasterConfig, Rasterizer, View};
-use air2::scene::{Limits, Scene};
+use air2::raster::{DEFAULT_MAX_DRAWN_PIXELS, DrawBudget, RasterConfig, RasterError, Rasterizer, View};
+use air2::scene::{FeatureKind, LaneType, Limits, MapFeature, Scene, Signal};
 use common::*;
 
 const GREEN: [u8; 3] = [0, 255, 0];
@@ -253,4 +256,146 @@ fn agrees_with_the_reference_rasters_of_real_1() {
     eprintln!("drawn-pixel IoU with the reference: {iou:.3}");
     assert!(iou > 0.6, "drawn-pixel IoU with the reference is {iou:.3}");
     assert_eq!(ours.rgb(112, 112)[1], 255, "the agent is green at its pixel");
+}
+
+/// Two cars and one lane of `n` points zig-zagging across the whole width of
+/// agent 0's view: every segment walks all 448 columns.
+fn zigzag(n: usize) -> Scene {
+    let mut s = scene(&two_cars());
+    let view = rasterizer().view(&s, 0).unwrap();
+    let points = (0..n)
+        .map(|i| {
+            let (x, y) = view.to_world(if i % 2 == 0 { 0.0 } else { 447.0 }, (i * 37 % 224) as f64);
+            [x, y]
+        })
+        .collect();
+    s.map_features.push(MapFeature::new(99, FeatureKind::Lane(LaneType::SurfaceStreet), points));
+    s
+}
+
+#[test]
+fn a_million_point_zigzag_is_refused_within_one_segment_of_the_budget() {
+    let s = zigzag(1_000_000);
+    let r = rasterizer();
+    for limit in [10_000, DEFAULT_MAX_DRAWN_PIXELS] {
+        let err = r.render_within(&s, 0, None, &DrawBudget::new(limit, None)).unwrap_err();
+        let RasterError::TooMuchToDraw { agent_id, pixels, limit: reported } = err else {
+            panic!("{err}");
+        };
+        assert_eq!((agent_id, reported), (1, limit));
+        // The segment that passes the limit is refused before it is walked,
+        // and a segment walks at most the image's 448 columns.
+        assert!(pixels > limit && pixels <= limit + 448, "stopped at {pixels} for a limit of {limit}");
+        let message = err.to_string();
+        assert!(
+            message.contains("agent 1's view") && message.contains(&format!("more than {limit} pixels")),
+            "{message}"
+        );
+    }
+    // The same lane, a thousand points long, is drawn.
+    assert!(r.render_within(&zigzag(1000), 0, None, &DrawBudget::default()).is_ok());
+}
+
+#[test]
+fn a_raised_cancel_flag_stops_render_and_overlay() {
+    let s = scene(&two_cars());
+    let r = rasterizer();
+    let cancel = Cancel::new();
+    let budget = DrawBudget::new(DEFAULT_MAX_DRAWN_PIXELS, Some(cancel.clone()));
+    let base = r.render_within(&s, 0, None, &budget).unwrap();
+    let future = s.current_state(1).constant_velocity_future();
+    assert!(r.overlay_within(&base, &s, 0, &future, &budget).is_ok());
+    cancel.cancel();
+    assert_eq!(r.render_within(&s, 0, None, &budget), Err(RasterError::Cancelled));
+    assert_eq!(r.render_within(&s, 0, Some(1), &budget), Err(RasterError::Cancelled));
+    assert_eq!(r.overlay_within(&base, &s, 0, &future, &budget), Err(RasterError::Cancelled));
+}
+
+#[test]
+fn a_flag_raised_mid_drawing_stops_it_within_the_feature() {
+    // Unbudgeted, this lane plots 4.5e8 pixels: several seconds even
+    // optimised. Only a check inside the feature's loop stops it soon.
+    let s = zigzag(1_000_000);
+    let r = rasterizer();
+    let cancel = Cancel::new();
+    let budget = DrawBudget::new(u64::MAX, Some(cancel.clone()));
+    let raise = std::thread::spawn(move || {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        cancel.cancel();
+        std::time::Instant::now()
+    });
+    let got = r.render_within(&s, 0, None, &budget);
+    let stopped = std::time::Instant::now();
+    let raised = raise.join().unwrap();
+    assert_eq!(got, Err(RasterError::Cancelled));
+    let late = stopped.saturating_duration_since(raised);
+    assert!(late < std::time::Duration::from_secs(1), "stopped {late:?} after the flag went up");
+}
+
+#[test]
+fn the_default_budget_draws_ordinary_scenes_exactly_as_unbudgeted() {
+    let r = rasterizer();
+    let budget = DrawBudget::default();
+    for spec in [FixtureSpec::womd_sized(3), FixtureSpec::small(1)] {
+        let s = Scene::from_womd(&fixture::scenario(&spec), &Limits::default(), "scenario").unwrap();
+        let predictable: Vec<usize> = (0..s.agents.len())
+            .filter(|&a| s.agents[a].agent_type.is_predicted() && s.current_state(a).valid)
+            .collect();
+        assert!(predictable.len() >= 2);
+        // Every fourth agent keeps this quick unoptimised; each drawn three ways.
+        for (k, &a) in predictable.iter().enumerate().step_by(4) {
+            let partner = predictable[(k + 1) % predictable.len()];
+            let base = r.render(&s, a, None).unwrap();
+            assert_eq!(r.render_within(&s, a, None, &budget).unwrap(), base, "agent {a}");
+            assert_eq!(
+                r.render_within(&s, a, Some(partner), &budget).unwrap(),
+                r.render(&s, a, Some(partner)).unwrap()
+            );
+            let future = s.current_state(partner).constant_velocity_future();
+            assert_eq!(
+                r.overlay_within(&base, &s, a, &future, &budget).unwrap(),
+                r.overlay(&base, &s, a, &future).unwrap()
+            );
+        }
+    }
+}
+
+#[test]
+fn the_first_signal_listed_for_a_lane_colours_it() {
+    use air2::scene::SignalState::*;
+    let palette = RasterConfig::default().palette;
+    let mut s = api::Scene::default();
+    s.agents.push(parked(1, api::AgentType::Vehicle, 0.0, 0.0, 0.0));
+    // Lanes 10, 20, 30 and 40 m to the left.
+    for (i, id) in [(1, 13), (2, 11), (3, 12), (4, 14)] {
+        let y = 10.0 * f64::from(i);
+        s.map_features.push(lane(id, &[(-40.0, y), (100.0, y)]));
+    }
+    let mut s = scene(&s);
+    // Listed out of id order, with repeats: the first for each lane wins.
+    s.signals = [(12, Go), (13, Stop), (12, Stop), (13, Go), (11, Caution), (12, Caution), (13, Caution)]
+        .map(|(lane_id, state)| Signal { lane_id, state })
+        .to_vec();
+    let img = rasterizer().render(&s, 0, None).unwrap();
+    assert_eq!(img.rgb(200, 137), palette.signal_stop, "lane 13");
+    assert_eq!(img.rgb(200, 162), palette.signal_caution, "lane 11");
+    assert_eq!(img.rgb(200, 187), palette.signal_go, "lane 12");
+    assert_eq!(img.rgb(200, 212), palette.lane_surface_street, "lane 14 has no signal");
+}
+
+#[test]
+#[ignore]
+fn zz_tmp_render_loop() {
+    let r = rasterizer();
+    let s = Scene::from_womd(&fixture::scenario(&FixtureSpec::womd_sized(3)), &Limits::default(), "s").unwrap();
+    let small = Scene::from_womd(&fixture::scenario(&FixtureSpec::small(1)), &Limits::default(), "s").unwrap();
+    zz_tmp_loop(&r, &s, &small);
+}
+
+#[inline(never)]
+fn zz_tmp_loop(r: &Rasterizer, s: &Scene, small: &Scene) {
+    for _ in 0..20 {
+        std::hint::black_box(r.render(std::hint::black_box(s), 0, None).unwrap());
+        std::hint::black_box(r.render(std::hint::black_box(small), 0, None).unwrap());
+    }
 }

@@ -292,7 +292,8 @@ async fn expired_deadlines_are_deadline_exceeded() {
     // `grpc-timeout` it sends, answering CANCELLED locally, which would hide
     // what the server does (grpc-go and grpc-java clients do the same but
     // say DEADLINE_EXCEEDED).
-    use air2::proto::air2::v1::prediction_service_server::PredictionService;
+    use air2::service::codec::Encoded;
+    use air2::service::raw::prediction_service_server::PredictionService;
     let cfg = config();
     let sources = ModelSources::from_config(&cfg).unwrap();
     let pipeline = air2::service::server::load_pipeline(&cfg, &sources).unwrap();
@@ -301,7 +302,7 @@ async fn expired_deadlines_are_deadline_exceeded() {
     let service = air2::service::grpc::Service::new(state);
     let record = womd_records().remove(0);
     let call = |timeout: &str| {
-        let mut req = tonic::Request::new(womd_request(&record));
+        let mut req = tonic::Request::new(Encoded::from_message(&womd_request(&record)));
         req.metadata_mut().insert("grpc-timeout", timeout.parse().unwrap());
         service.predict_interaction(req)
     };

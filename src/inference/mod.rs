@@ -20,7 +20,7 @@ pub use batch::{Backend, OrtBackend, Outputs, Rows};
 use crate::contract::{ContractError, METADATA_KEY, ModelKind, ModelMetadata, RasterMode};
 use crate::features::{FeatureError, agent_features};
 use crate::frame::{AgentFrame, PAIR_KINDS, pair_kind, type_one_hot};
-use crate::raster::{Raster, RasterError, Rasterizer};
+use crate::raster::{DrawBudget, Raster, RasterError, Rasterizer};
 use crate::runtime::{RuntimeError, SessionOptions, session_from_memory};
 use crate::scene::{FUTURE_STEPS, Scene};
 
@@ -215,13 +215,23 @@ impl AirSpec {
     /// The rows of `agents`' base images, and the images themselves (the
     /// re-rasterized AIR² input draws on top of them).
     pub fn rows(&self, scene: &Scene, agents: &[usize]) -> Result<(Rows, Vec<Raster>), InferenceError> {
+        self.rows_within(scene, agents, &DrawBudget::unlimited())
+    }
+
+    /// [`AirSpec::rows`] within a drawing budget per image (the server's).
+    pub fn rows_within(
+        &self,
+        scene: &Scene,
+        agents: &[usize],
+        budget: &DrawBudget,
+    ) -> Result<(Rows, Vec<Raster>), InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
         rows.image = vec![0f32; agents.len() * rows.chw];
         let mut images = Vec::with_capacity(agents.len());
         for (k, &a) in agents.iter().enumerate() {
             let t = one_hot(scene, a)?;
-            let img = self.rasterizer.render(scene, a, None)?;
+            let img = self.rasterizer.render_within(scene, a, None, budget)?;
             img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
             images.push(img);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
@@ -273,8 +283,13 @@ impl JointSpec {
         self.metadata.raster_mode.unwrap_or(RasterMode::Green)
     }
 
-    /// Checks that `air` can draw the partners of this model's inputs.
-    pub fn check_air(&self, air: Option<&AirSpec>) -> Result<(), InferenceError> {
+    /// Checks that `air` can draw the partners of this model's inputs: the
+    /// same raster config and, given `air_sha256` (`contract::sha256_hex` of
+    /// the AIR model's .onnx file), the very AIR model that drew this
+    /// model's training images (`ModelMetadata::check_partner_air`). The
+    /// server always gives the digest; `JointModel::load` holds no file
+    /// bytes of its AIR model and checks the raster config only.
+    pub fn check_air(&self, air: Option<&AirSpec>, air_sha256: Option<&str>) -> Result<(), InferenceError> {
         if self.raster_mode() != RasterMode::Rerasterized {
             return Ok(());
         }
@@ -284,7 +299,10 @@ impl JointSpec {
             Some(a) if a.metadata.raster != self.metadata.raster => {
                 mismatch("the AIR and AIR² models were trained with different raster configs")
             }
-            Some(_) => Ok(()),
+            Some(a) => match air_sha256 {
+                Some(sha) => Ok(self.metadata.check_partner_air(&a.metadata, sha)?),
+                None => Ok(()),
+            },
         }
     }
 
@@ -314,14 +332,27 @@ impl JointSpec {
         pair: [usize; 2],
         rerasterized: Option<Rerasterized<'_>>,
     ) -> Result<Rows, InferenceError> {
+        self.rows_within(scene, pair, rerasterized, &DrawBudget::unlimited())
+    }
+
+    /// [`JointSpec::rows`] within a drawing budget per image (the server's).
+    pub fn rows_within(
+        &self,
+        scene: &Scene,
+        pair: [usize; 2],
+        rerasterized: Option<Rerasterized<'_>>,
+        budget: &DrawBudget,
+    ) -> Result<Rows, InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
         rows.image = vec![0f32; 2 * rows.chw];
         for k in 0..2 {
             let (a, b) = (pair[k], pair[1 - k]);
             let img = match rerasterized {
-                Some((bases, futures)) => self.rasterizer.overlay(&bases[k], scene, a, futures[1 - k])?,
-                None => self.rasterizer.render(scene, a, Some(b))?,
+                Some((bases, futures)) => {
+                    self.rasterizer.overlay_within(&bases[k], scene, a, futures[1 - k], budget)?
+                }
+                None => self.rasterizer.render_within(scene, a, Some(b), budget)?,
             };
             img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
@@ -457,7 +488,7 @@ impl JointModel {
     pub fn load(bytes: &[u8], air: Option<AirModel>, opts: &SessionOptions) -> Result<Self, InferenceError> {
         let (metadata, backend) = load_backend(bytes, ModelKind::Air2, opts)?;
         let spec = JointSpec::new(metadata.clone())?;
-        spec.check_air(air.as_ref().map(|a| &a.spec))?;
+        spec.check_air(air.as_ref().map(|a| &a.spec), None)?;
         Ok(Self { spec, backend, metadata, air })
     }
 

@@ -27,6 +27,7 @@ fn scene(id: &str, agents: Vec<Agent>) -> Scene {
         current_index: 10,
         objects_of_interest: agents.iter().take(2).map(|a| a.id).collect(),
         tracks_to_predict: vec![],
+        implausible: vec![],
         agents,
         map_features: vec![],
         signals: vec![],

@@ -6,10 +6,37 @@
 //! [`womd`]). Both converters validate as they go (see [`validate`]), so a
 //! `Scene` that exists is one the rasterizer and the networks can take:
 //! finite numbers, sane sizes, unique ids, counts within limits.
+//!
+//! # Physically impossible states
+//!
+//! Real perception glitches: a track of a real WOMD scene may, for one step,
+//! report a speed no road user reaches or a box longer than any truck, while
+//! every number is finite and the track's other states are fine. Refusing
+//! the whole scene for one such state cost the planner a prediction cycle
+//! and the evaluation a whole file, for a state that is most often on some
+//! car nobody asked about. So the two converters tell malformed input from
+//! impossible measurements:
+//!
+//! - *Malformed* (NaN or infinite numbers, coordinates beyond the limit,
+//!   box sizes of zero or less, wrong counts, unknown enums, duplicate ids,
+//!   dangling indices) is refused, as a bug of the sender.
+//! - *Impossible* (speed above [`Limits::max_speed`], box length or width
+//!   above [`Limits::max_box_size`]) is not an error: the state is marked
+//!   invalid (`valid = false`, so it is neither drawn nor used as a feature
+//!   or a training target, like a step the agent was not observed at) and
+//!   recorded in [`Scene::implausible`] with the field an error would have
+//!   named.
+//! - An agent to be predicted is still refused for an impossible state in
+//!   the history the models read (the last [`HISTORY_STEPS`] states up to
+//!   now): its prediction would start from a state we know is wrong.
+//!   [`Scene::resolve_targets`] and [`Scene::resolve_pair`], the only ways
+//!   the service and the trainer pick agents to predict, apply that rule,
+//!   so serving and training treat the same record the same way.
 
 pub mod snapshot;
 pub mod to_snapshot;
 pub mod validate;
+pub mod wire;
 pub mod womd;
 
 pub use to_snapshot::womd_to_snapshot;
@@ -270,6 +297,22 @@ pub struct Signal {
     pub state: SignalState,
 }
 
+/// A state that was well-formed but physically impossible (see the module
+/// documentation): the converter turned it into an invalid state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImplausibleState {
+    /// Index into `Scene::agents`.
+    pub agent: usize,
+    /// Index into that agent's `states`.
+    pub step: usize,
+    /// The request path of the offending value, as an error would name it,
+    /// e.g. `scene.snapshot.agents[3].history[10].velocity_x`.
+    pub field: String,
+    /// What was impossible about it, e.g. `speed 108 m/s exceeds the limit
+    /// of 100 m/s`.
+    pub reason: String,
+}
+
 /// A validated scene.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scene {
@@ -285,6 +328,9 @@ pub struct Scene {
     pub objects_of_interest: Vec<i64>,
     /// WOMD `tracks_to_predict` as agent ids; empty for a snapshot.
     pub tracks_to_predict: Vec<i64>,
+    /// States that were physically impossible and are now invalid, by agent
+    /// then step (see the module documentation).
+    pub implausible: Vec<ImplausibleState>,
 }
 
 impl Scene {
@@ -317,9 +363,30 @@ impl Scene {
         &states[start..(start + FUTURE_STEPS).min(states.len())]
     }
 
+    /// How many states the converter found physically impossible and turned
+    /// invalid: what a response reports as `implausible_states_ignored`.
+    /// Once the agents to predict are resolved, none of these is in their
+    /// history, so all are of other agents, or in a record's future, which
+    /// the server does not read.
+    pub fn implausible_count(&self) -> usize {
+        self.implausible.len()
+    }
+
+    /// The first physically impossible state of `agent` among the history
+    /// states the models read (the last [`HISTORY_STEPS`] up to now), if any.
+    /// An agent with one cannot be predicted; one in its future only makes
+    /// that step unobserved (not a training target, not scored).
+    pub fn implausible_in_history(&self, agent: usize) -> Option<&ImplausibleState> {
+        let first = (self.current_index + 1).saturating_sub(HISTORY_STEPS);
+        self.implausible.iter().find(|r| r.agent == agent && (first..=self.current_index).contains(&r.step))
+    }
+
     /// Resolves the ids of agents to predict, checking that each exists, is
-    /// distinct, is of a predicted type and is valid now. `field` names the
-    /// request field the ids came from, for errors.
+    /// distinct, is of a predicted type, has no physically impossible state
+    /// in its history and is valid now. `field` names the request field the
+    /// ids came from, for errors; an impossible state is refused with its
+    /// own field named (`scene.snapshot.agents[1].history[10].velocity_x`),
+    /// since that is what the client has to fix.
     pub fn resolve_targets(&self, ids: &[i64], field: &str) -> Result<Vec<usize>, SceneError> {
         let mut out = Vec::with_capacity(ids.len());
         for (i, &id) in ids.iter().enumerate() {
@@ -337,6 +404,19 @@ impl Scene {
                     format!("agent {id} is of type other; only vehicles, pedestrians and cyclists are predicted"),
                 ));
             }
+            // Before the validity check: an impossible current state is
+            // invalid now, and "no valid state" would hide why.
+            if let Some(r) = self.implausible_in_history(idx) {
+                return Err(SceneError::invalid(
+                    r.field.clone(),
+                    format!(
+                        "{} (agent {id}, named by {}, is to be predicted; only states of other agents may be \
+                         physically impossible)",
+                        r.reason,
+                        at()
+                    ),
+                ));
+            }
             if !self.current_state(idx).valid {
                 return Err(SceneError::invalid(at(), format!("agent {id} has no valid state at the current time")));
             }
@@ -345,7 +425,8 @@ impl Scene {
         Ok(out)
     }
 
-    /// Resolves the interacting pair: exactly two distinct predictable agents.
+    /// Resolves the interacting pair: exactly two distinct predictable agents,
+    /// by the rules of [`Scene::resolve_targets`].
     pub fn resolve_pair(&self, ids: &[i64], field: &str) -> Result<[usize; 2], SceneError> {
         if ids.len() != 2 {
             return Err(SceneError::invalid(field, format!("must name exactly 2 agents, got {}", ids.len())));

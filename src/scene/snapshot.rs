@@ -3,11 +3,16 @@
 //! Stricter than the WOMD path, because it is our own contract: every agent
 //! carries exactly 11 history states, types must be set, a map feature's type
 //! must match its kind and a stop sign is exactly one point.
+//!
+//! A history state that is well-formed but physically impossible (speed or
+//! box size beyond the limits) becomes an invalid state recorded in
+//! `Scene::implausible` (see the [`super`] module documentation); the request
+//! is refused for it only if the agent is one to be predicted.
 
 use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
 use super::{
-    Agent, AgentType, FeatureKind, HISTORY_STEPS, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene,
-    SceneError, Signal, SignalState, State, wrap_angle,
+    Agent, AgentType, FeatureKind, HISTORY_STEPS, ImplausibleState, LaneType, Limits, MapFeature, RoadEdgeType,
+    RoadLineType, Scene, SceneError, Signal, SignalState, State, wrap_angle,
 };
 use crate::proto::air2::v1::{self as api, map_feature::WomdType};
 
@@ -43,6 +48,7 @@ impl Scene {
         check_count(|| format!("{field}.traffic_signals"), s.traffic_signals.len(), limits.max_signals)?;
 
         let mut agents = Vec::with_capacity(s.agents.len());
+        let mut implausible = Vec::new();
         for (ai, a) in s.agents.iter().enumerate() {
             let at = |what: &str| format!("{field}.agents[{ai}].{what}");
             let agent_type = AgentType::from_code(a.r#type).ok_or_else(|| {
@@ -69,8 +75,17 @@ impl Scene {
                     width: h.width,
                     valid: h.valid,
                 };
-                check_state(&st, limits, &NAMES, &|| at(&format!("history[{si}]")))?;
-                states.push(if st.valid { State { heading: wrap_angle(st.heading), ..st } } else { State::INVALID });
+                let bad = check_state(&st, limits, &NAMES, &|| at(&format!("history[{si}]")))?;
+                // Invalid states carry no values here, impossible ones
+                // included: nothing downstream can read what it must not use.
+                states.push(if st.valid && bad.is_none() {
+                    State { heading: wrap_angle(st.heading), ..st }
+                } else {
+                    State::INVALID
+                });
+                if let Some(b) = bad {
+                    implausible.push(ImplausibleState { agent: ai, step: si, field: b.field, reason: b.reason });
+                }
             }
             agents.push(Agent { id: a.id, agent_type, is_sdc: a.is_sdc, states });
         }
@@ -121,6 +136,7 @@ impl Scene {
             signals,
             objects_of_interest: Vec::new(),
             tracks_to_predict: Vec::new(),
+            implausible,
         })
     }
 }

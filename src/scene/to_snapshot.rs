@@ -10,8 +10,11 @@
 //!
 //! Nothing is validated beyond what is needed to build the message (the
 //! indices that place "now" and the SDC); values that `from_snapshot` would
-//! refuse (NaN, absurd sizes) are copied as they are, so the server, not this
-//! converter, reports them.
+//! refuse (NaN, zero sizes) are copied as they are, so the server, not this
+//! converter, reports them. So are physically impossible states (a glitch
+//! at 108 m/s): the snapshot sends them valid, as the record has them, and
+//! `from_snapshot` turns them invalid and records them as `from_womd` does,
+//! so both paths accept the same scenes and refuse the same targets.
 
 use super::{HISTORY_STEPS, LaneType, RoadEdgeType, RoadLineType, SceneError, SignalState};
 use crate::proto::air2::v1 as api;
@@ -133,8 +136,24 @@ mod tests {
     use crate::scene::{Limits, Scene, State};
 
     /// `from_womd`'s scene cut down to the history, as `from_snapshot`
-    /// represents it (invalid states carry no values).
+    /// represents it (invalid states carry no values; impossible states are
+    /// named by their snapshot path).
     fn history_only(scene: &Scene) -> Scene {
+        let now = scene.current_index;
+        let implausible = scene
+            .implausible
+            .iter()
+            .filter(|r| r.step <= now && r.step + HISTORY_STEPS > now)
+            .map(|r| {
+                let h = r.step + HISTORY_STEPS - 1 - now;
+                let (womd, snap) = (
+                    format!("scenario.tracks[{}].states[{}].", r.agent, r.step),
+                    format!("snapshot.agents[{}].history[{h}].", r.agent),
+                );
+                assert!(r.field.starts_with(&womd), "{}", r.field);
+                crate::scene::ImplausibleState { step: h, field: r.field.replacen(&womd, &snap, 1), ..r.clone() }
+            })
+            .collect();
         let agents = (0..scene.agents.len())
             .map(|i| {
                 let states =
@@ -150,6 +169,7 @@ mod tests {
             signals: scene.signals.clone(),
             objects_of_interest: Vec::new(),
             tracks_to_predict: Vec::new(),
+            implausible,
         }
     }
 
@@ -204,6 +224,24 @@ mod tests {
         assert_eq!(snap.agents[0].r#type, api::AgentType::Other as i32);
         assert!(snap.agents.iter().all(|a| a.history[..7].iter().all(|h| !h.valid)), "steps -7..-1 precede the record");
         assert!(snap.map_features.iter().all(|f| !f.points.is_empty()));
+    }
+
+    #[test]
+    fn impossible_states_convert_and_are_recorded_alike_on_both_paths() {
+        let mut s = crate::fixture::scenario(&crate::fixture::FixtureSpec::small(4));
+        // A 108 m/s glitch now, a 60 m box in the history, one in the
+        // future (not in the snapshot), all on background tracks.
+        s.tracks[3].states[10].velocity_x = Some(108.0);
+        s.tracks[4].states[2].length = Some(60.0);
+        s.tracks[5].states[40].width = Some(51.0);
+        for (t, step) in [(3, 10), (4, 2), (5, 40)] {
+            assert_eq!(s.tracks[t].states[step].valid, Some(true), "the fixture has track {t} valid at {step}");
+        }
+        round_trip(&s);
+        let scene = Scene::from_womd(&s, &Limits::default(), "scenario").unwrap();
+        assert_eq!(scene.implausible_count(), 3);
+        let snap = Scene::from_snapshot(&womd_to_snapshot(&s, "scenario").unwrap(), &Limits::default(), "snapshot");
+        assert_eq!(snap.unwrap().implausible_count(), 2, "the future is not in a snapshot");
     }
 
     #[test]

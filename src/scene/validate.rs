@@ -5,6 +5,16 @@
 //! know what to fix; the server maps them all to INVALID_ARGUMENT. Limits are
 //! configurable (`[limits]` in the server config) and bound the work and the
 //! memory one request can cost.
+//!
+//! A state's checks come in two kinds. *Malformed* input (a number that is
+//! not finite, a coordinate beyond `max_abs_coordinate`, a box size that is
+//! zero, i.e. unset in proto3, or negative) is a bug in whatever produced the
+//! message and refuses the scene. A *physically impossible* measurement (a
+//! speed above `max_speed`, a box longer or wider than `max_box_size`) is
+//! what real perception emits now and then: `check_state` reports it as an
+//! `Implausibility` instead, the converter marks the state invalid and
+//! records it in `Scene::implausible`, and only an agent that is to be
+//! predicted is refused for one (`Scene::resolve_targets`).
 
 use super::State;
 
@@ -21,10 +31,15 @@ pub struct Limits {
     pub max_signals: usize,
     /// Largest |x| or |y| accepted (metres).
     pub max_abs_coordinate: f64,
-    /// Largest box length or width accepted (metres).
+    /// Largest plausible box length or width (metres). A state beyond it is
+    /// well-formed but impossible: it is treated as invalid, and refused only
+    /// in the history of an agent to be predicted.
     pub max_box_size: f32,
-    /// Largest speed accepted (m/s).
+    /// Largest plausible speed (m/s); beyond it, as for `max_box_size`.
     pub max_speed: f32,
+    /// Pixels one image of the scene may plot (`raster::DrawBudget`): what
+    /// bounds a request's raster CPU by the image, not by its map.
+    pub max_drawn_pixels: u64,
 }
 
 impl Default for Limits {
@@ -36,6 +51,7 @@ impl Default for Limits {
             max_map_points: 1_000_000,
             max_signals: 4096,
             max_abs_coordinate: 1.0e7,
+            max_drawn_pixels: crate::raster::DEFAULT_MAX_DRAWN_PIXELS,
             max_box_size: 50.0,
             max_speed: 100.0,
         }
@@ -81,18 +97,30 @@ pub(crate) struct StateFieldNames {
     pub width: &'static str,
 }
 
+/// A well-formed state that no road user can be in: the field of its first
+/// violation and the reasons for all of them.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Implausibility {
+    pub field: String,
+    pub reason: String,
+}
+
 /// Checks a valid state; invalid states are not looked at (they may hold
-/// anything).
+/// anything). Malformed numbers are an error; a well-formed but physically
+/// impossible state comes back as `Ok(Some(..))` for the caller to mark
+/// invalid and record. Every malformed check runs first, so a state that is
+/// both (a 400 m/s box with a NaN heading) is refused.
 pub(crate) fn check_state(
     s: &State,
     limits: &Limits,
     names: &StateFieldNames,
     at: &dyn Fn() -> String,
-) -> Result<(), SceneError> {
+) -> Result<Option<Implausibility>, SceneError> {
     if !s.valid {
-        return Ok(());
+        return Ok(None);
     }
-    let err = |name: &str, reason: String| SceneError::invalid(format!("{}.{name}", at()), reason);
+    let path = |name: &str| format!("{}.{name}", at());
+    let err = |name: &str, reason: String| SceneError::invalid(path(name), reason);
     for (name, v) in [(names.x, s.x), (names.y, s.y)] {
         check_coordinate(v, limits).map_err(|r| err(name, r))?;
     }
@@ -102,18 +130,36 @@ pub(crate) fn check_state(
             return Err(err(name, format!("not finite ({v})")));
         }
     }
-    if s.speed() > limits.max_speed {
-        return Err(err(
-            names.velocity_x,
-            format!("speed {} m/s exceeds the limit of {} m/s", s.speed(), limits.max_speed),
-        ));
-    }
-    for (name, v) in [(names.length, s.length), (names.width, s.width)] {
-        if !(v.is_finite() && v > 0.0 && v <= limits.max_box_size) {
-            return Err(err(name, format!("box size {v} m is not in (0, {}]", limits.max_box_size)));
+    let sizes = [(names.length, s.length), (names.width, s.width)];
+    for (name, v) in sizes {
+        // Zero is what an unset proto3 field reads as: the producer forgot
+        // the box, which is a bug to report, not a measurement.
+        if !(v.is_finite() && v > 0.0) {
+            return Err(err(name, format!("box size {v} m is not a positive number")));
         }
     }
-    Ok(())
+
+    let mut found: Vec<(&str, String)> = Vec::new();
+    // Finite components can still overflow to an infinite speed; that is
+    // above any limit too.
+    if s.speed() > limits.max_speed {
+        found
+            .push((names.velocity_x, format!("speed {} m/s exceeds the limit of {} m/s", s.speed(), limits.max_speed)));
+    }
+    for (name, v) in sizes {
+        if v > limits.max_box_size {
+            found.push((name, format!("box size {v} m exceeds the limit of {} m", limits.max_box_size)));
+        }
+    }
+    let mut found = found.into_iter();
+    Ok(found.next().map(|(name, mut reason)| {
+        // The field names the first violation; any further one is named in
+        // the reason, so none is lost.
+        for (other, r) in found {
+            reason += &format!("; {other}: {r}");
+        }
+        Implausibility { field: path(name), reason }
+    }))
 }
 
 pub(crate) fn check_coordinate(v: f64, limits: &Limits) -> Result<(), String> {

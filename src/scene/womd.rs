@@ -3,15 +3,24 @@
 //! Recorded data is taken as it is: tracks of unknown type become context
 //! (`Other`), invalid states are kept but never drawn, signal lane ids need
 //! not name a lane of the map. What would make the rasterizer or a network
-//! misbehave (non-finite or absurd numbers, duplicate ids, counts beyond the
-//! limits, dangling indices) is refused with the field named.
+//! misbehave (non-finite numbers, coordinates beyond the limit, box sizes of
+//! zero or less, duplicate ids, counts beyond the limits, dangling indices)
+//! is refused with the field named.
+//!
+//! A perception glitch (a finite state with an impossible speed or box size,
+//! as real WOMD tracks have now and then) is not: the state is kept with
+//! `valid = false`, like a step the agent was not seen at, and recorded in
+//! `Scene::implausible` (see the [`super`] module documentation). Only
+//! resolving that agent as one to predict, with the glitch in its history,
+//! is refused; one in a future makes that step unscored and no training
+//! target.
 
 use prost::Message;
 
 use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
 use super::{
-    Agent, AgentType, FeatureKind, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene, SceneError, Signal,
-    SignalState, State, wrap_angle,
+    Agent, AgentType, FeatureKind, ImplausibleState, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene,
+    SceneError, Signal, SignalState, State, wrap_angle,
 };
 use crate::proto::waymo::{self, map_feature::FeatureData};
 
@@ -28,6 +37,8 @@ const NAMES: StateFieldNames = StateFieldNames {
 impl Scene {
     /// Decodes and converts one serialized `Scenario` (a TFRecord payload).
     pub fn from_womd_bytes(bytes: &[u8], limits: &Limits, field: &str) -> Result<Scene, SceneError> {
+        // Counted in its wire form first: decoding allocates per element.
+        super::wire::check_scenario(bytes, limits, field)?;
         let scenario = waymo::Scenario::decode(bytes)
             .map_err(|e| SceneError::Decode { field: field.into(), reason: e.to_string() })?;
         Scene::from_womd(&scenario, limits, field)
@@ -40,6 +51,7 @@ impl Scene {
         let (current_index, sdc) = womd_indices(s, field)?;
 
         let mut agents = Vec::with_capacity(s.tracks.len());
+        let mut implausible = Vec::new();
         for (ti, t) in s.tracks.iter().enumerate() {
             check_count(|| format!("{field}.tracks[{ti}].states"), t.states.len(), limits.max_steps)?;
             let agent_type = t.object_type.and_then(AgentType::from_code).unwrap_or(AgentType::Other);
@@ -55,8 +67,12 @@ impl Scene {
                     width: o.width.unwrap_or(0.0),
                     valid: o.valid.unwrap_or(false),
                 };
-                check_state(&st, limits, &NAMES, &|| format!("{field}.tracks[{ti}].states[{si}]"))?;
-                states.push(State { heading: wrap_angle(st.heading), ..st });
+                let bad = check_state(&st, limits, &NAMES, &|| format!("{field}.tracks[{ti}].states[{si}]"))?;
+                // The values stay, as for any invalid state of a record.
+                states.push(State { heading: wrap_angle(st.heading), valid: st.valid && bad.is_none(), ..st });
+                if let Some(b) = bad {
+                    implausible.push(ImplausibleState { agent: ti, step: si, field: b.field, reason: b.reason });
+                }
             }
             agents.push(Agent { id: i64::from(t.id.unwrap_or(0)), agent_type, is_sdc: sdc == Some(ti), states });
         }
@@ -150,6 +166,7 @@ impl Scene {
             signals,
             objects_of_interest: s.objects_of_interest.iter().map(|&i| i64::from(i)).collect(),
             tracks_to_predict,
+            implausible,
         })
     }
 }

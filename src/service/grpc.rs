@@ -1,7 +1,9 @@
-//! The gRPC front: `air2.v1.PredictionService` on top of the [`Pipeline`].
-//! It owns what is about the wire, not the work: the client's deadline
-//! (`grpc-timeout`), readiness, mapping errors to status codes, a tracing
-//! span and the request metrics per call.
+//! The gRPC handlers: `air2.v1.PredictionService` on top of the
+//! [`Pipeline`]. They own what is about the API, not the work: readiness,
+//! mapping errors to status codes, a tracing span per call. The call's
+//! deadline and its metrics come from the front (`service::front`), which
+//! sees the call from its headers on; called without it (tests), a handler
+//! reads `grpc-timeout` and counts the call itself.
 
 use std::future::Future;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -11,15 +13,12 @@ use std::time::{Duration, Instant};
 use tonic::{Code, Request, Response, Status};
 use tracing::Instrument;
 
-use crate::proto::air2::v1 as api;
-use crate::proto::air2::v1::prediction_service_server::PredictionService;
-
+use super::codec::Encoded;
+use super::front::{CallInfo, DEADLINE_MARGIN};
 use super::pipeline::{Pipeline, PipelineError};
+use super::raw::prediction_service_server::{PredictionService, PredictionServiceServer};
 use super::telemetry;
-
-/// Answered just before the client's deadline, so the client reads
-/// DEADLINE_EXCEEDED from us rather than its transport giving up first.
-const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
+use crate::proto::air2::v1 as api;
 
 /// What the front shares with the server task: the pipeline once the
 /// models are loaded.
@@ -31,12 +30,27 @@ pub struct State {
     pub active: AtomicUsize,
 }
 
-struct Active<'a>(&'a AtomicUsize);
+/// One prediction call in flight, for the drain.
+pub struct Active(Arc<State>);
 
-impl Drop for Active<'_> {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::SeqCst);
+impl Active {
+    pub fn new(state: &Arc<State>) -> Self {
+        state.active.fetch_add(1, Ordering::SeqCst);
+        Self(state.clone())
     }
+}
+
+impl Drop for Active {
+    fn drop(&mut self) {
+        self.0.active.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// The PredictionService routes as the server mounts them.
+pub fn routes(state: Arc<State>, max_message_bytes: usize) -> PredictionServiceServer<Service> {
+    PredictionServiceServer::new(Service::new(state))
+        .max_decoding_message_size(max_message_bytes)
+        .max_encoding_message_size(max_message_bytes)
 }
 
 pub struct Service {
@@ -59,9 +73,12 @@ impl Service {
         F: FnOnce(Arc<Pipeline>, Req, Option<Instant>) -> Fut,
         Fut: Future<Output = Result<Resp, PipelineError>>,
     {
-        let started = Instant::now();
-        self.state.active.fetch_add(1, Ordering::SeqCst);
-        let _active = Active(&self.state.active);
+        let front = request.extensions().get::<CallInfo>().cloned();
+        if let Some(f) = &front {
+            f.started();
+        }
+        let started = front.as_ref().map_or_else(Instant::now, |f| f.arrived);
+        let _active = front.is_none().then(|| Active::new(&self.state));
         let id = request
             .metadata()
             .get("x-request-id")
@@ -69,10 +86,12 @@ impl Service {
             .map(str::to_owned)
             .unwrap_or_else(|| self.next_id.fetch_add(1, Ordering::Relaxed).to_string());
         let span = tracing::info_span!("request", method, request_id = %id);
-        let deadline = match request.metadata().get("grpc-timeout").map(|v| parse_grpc_timeout(v.as_bytes())) {
-            None => None,
-            Some(Some(d)) => Some(started + d.saturating_sub(DEADLINE_MARGIN)),
-            Some(None) => {
+        let deadline = match (&front, request.metadata().get("grpc-timeout").map(|v| parse_grpc_timeout(v.as_bytes())))
+        {
+            (Some(f), _) => f.deadline,
+            (None, None) => None,
+            (None, Some(Some(d))) => Some(started + d.saturating_sub(DEADLINE_MARGIN)),
+            (None, Some(None)) => {
                 let s = Status::invalid_argument("grpc-timeout header: malformed");
                 telemetry::observe_request(method, s.code(), started.elapsed());
                 return Err(s);
@@ -95,7 +114,10 @@ impl Service {
         .await;
         let code = result.as_ref().map_or_else(|s| s.code(), |_| Code::Ok);
         let elapsed = started.elapsed();
-        telemetry::observe_request(method, code, elapsed);
+        match &front {
+            Some(f) => f.answered(code),
+            None => telemetry::observe_request(method, code, elapsed),
+        }
         span.in_scope(|| match &result {
             Ok(_) => tracing::debug!(ms = elapsed.as_secs_f64() * 1e3, "ok"),
             Err(s) if s.code() == Code::Internal => {
@@ -110,7 +132,10 @@ impl Service {
 fn status(e: PipelineError) -> Status {
     let msg = e.to_string();
     match e {
-        PipelineError::Invalid(_) | PipelineError::InvalidField { .. } => Status::invalid_argument(msg),
+        PipelineError::Invalid(_) | PipelineError::InvalidField { .. } | PipelineError::Decode(_) => {
+            Status::invalid_argument(msg)
+        }
+        PipelineError::Cancelled => Status::cancelled(msg),
         PipelineError::Overloaded(_) | PipelineError::QueueTimeout(_) => Status::resource_exhausted(msg),
         PipelineError::DeadlineExceeded => Status::deadline_exceeded(msg),
         PipelineError::Internal(_) => Status::internal(msg),
@@ -139,21 +164,21 @@ pub fn parse_grpc_timeout(v: &[u8]) -> Option<Duration> {
 impl PredictionService for Service {
     async fn predict_interaction(
         &self,
-        request: Request<api::PredictInteractionRequest>,
+        request: Request<Encoded<api::PredictInteractionRequest>>,
     ) -> Result<Response<api::PredictInteractionResponse>, Status> {
         self.call("PredictInteraction", request, |p, r, d| async move { p.interaction(r, d).await }).await
     }
 
     async fn predict_motion(
         &self,
-        request: Request<api::PredictMotionRequest>,
+        request: Request<Encoded<api::PredictMotionRequest>>,
     ) -> Result<Response<api::PredictMotionResponse>, Status> {
         self.call("PredictMotion", request, |p, r, d| async move { p.motion(r, d).await }).await
     }
 
     async fn get_model_info(
         &self,
-        request: Request<api::GetModelInfoRequest>,
+        request: Request<Encoded<api::GetModelInfoRequest>>,
     ) -> Result<Response<api::GetModelInfoResponse>, Status> {
         self.call("GetModelInfo", request, |p, _, _| async move { Ok(p.model_info()) }).await
     }

@@ -10,12 +10,24 @@
 //! partner's future drawn on. In green mode one AIR² trip. An ensemble sends
 //! the same rows to every member and averages (`JointSpec::decode`).
 //! Dropping the request's future (client cancelled, deadline passed)
-//! withdraws its queued work.
+//! withdraws its queued work and raises its [`Cancel`] flag, which the
+//! work on the blocking pool checks between stages and inside the
+//! rasterizer's loops. The pipeline slot and the raster permit move into
+//! that work and are released when it ends, not when the client leaves, so
+//! abandoned requests can never run more work at once than admitted ones.
+//!
+//! A request arrives still encoded: it is counted in its wire form
+//! (`scene::wire`) and decoded after admission on the blocking pool, so no
+//! request allocates beyond the limits, and none before it is admitted.
 
 use std::sync::Arc;
 use std::time::Instant;
 
+use prost::Message;
 use tokio::sync::Semaphore;
+
+use crate::cancel::Cancel;
+use crate::raster::{DrawBudget, RasterError};
 
 use crate::anchors::K;
 use crate::contract::{ModelKind, ModelMetadata, RasterMode};
@@ -25,6 +37,7 @@ use crate::scene::{AgentType, Limits, Scene, SceneError};
 
 use super::admission::{QueueWait, Rule};
 use super::batcher::{BatchError, Batcher};
+use super::codec::Encoded;
 use super::telemetry;
 
 /// Largest `options.num_modes`.
@@ -44,6 +57,11 @@ pub enum PipelineError {
     QueueTimeout(u64),
     #[error("deadline exceeded")]
     DeadlineExceeded,
+    #[error("request does not decode: {0}")]
+    Decode(String),
+    /// Nobody waits for the answer any more (the client went away).
+    #[error("cancelled")]
+    Cancelled,
     #[error("{0}")]
     Internal(String),
 }
@@ -63,6 +81,12 @@ impl From<InferenceError> for PipelineError {
             // Resolved pairs are predictable; this guards a future caller.
             InferenceError::NotPredicted(id) => {
                 PipelineError::InvalidField { field: "agent_ids", reason: format!("agent {id} cannot be predicted") }
+            }
+            InferenceError::Raster(RasterError::Cancelled) => PipelineError::Cancelled,
+            // The request's map (or agents) would cost more drawing than an
+            // image may: the client's to fix, not a server fault.
+            InferenceError::Raster(e @ RasterError::TooMuchToDraw { .. }) => {
+                PipelineError::InvalidField { field: "scene.map_features", reason: e.to_string() }
             }
             other => PipelineError::Internal(other.to_string()),
         }
@@ -90,6 +114,8 @@ pub struct PipelineLimits {
     /// Images per inference call a motion request is cut into.
     pub motion_chunk: usize,
     pub max_motion_agents: usize,
+    /// Pixels one image may draw (`raster::DrawBudget`).
+    pub max_drawn_pixels: u64,
 }
 
 /// One loaded model with its batcher.
@@ -123,37 +149,80 @@ impl Drop for Slot {
     }
 }
 
+/// One request waiting for a pipeline slot, on `air2_queued_requests`.
+struct Queued;
+
+impl Queued {
+    fn enter() -> Self {
+        metrics::gauge!("air2_queued_requests").increment(1.0);
+        Queued
+    }
+}
+
+impl Drop for Queued {
+    fn drop(&mut self) {
+        metrics::gauge!("air2_queued_requests").decrement(1.0);
+    }
+}
+
 /// The CPU stage of an interaction request, before any model runs.
 pub struct PreparedInteraction {
     pub scene: Scene,
     pub pair: [usize; 2],
+    pub num_modes: usize,
+    pub include_marginals: bool,
     /// AIR rows of both agents (re-rasterized mode) or the AIR² rows (green).
     pub rows: Rows,
     /// Both agents' base images (re-rasterized mode), else empty.
     pub bases: Vec<crate::raster::Raster>,
 }
 
-/// Decodes, validates and rasterizes an interaction request: everything a
-/// client's bytes reach before inference. Pure and synchronous, so the
-/// fuzz targets (`fuzz/`) drive exactly what the server runs.
+/// Counts (`scene::wire`) and decodes a request's bytes.
+fn decode<M: Message + Default>(bytes: &[u8], limits: &Limits) -> Result<M, PipelineError> {
+    crate::scene::wire::check_request(bytes, limits)?;
+    M::decode(bytes).map_err(|e| PipelineError::Decode(e.to_string()))
+}
+
+fn check_cancel(budget: &DrawBudget) -> Result<(), PipelineError> {
+    if budget.cancel.as_ref().is_some_and(Cancel::is_cancelled) { Err(PipelineError::Cancelled) } else { Ok(()) }
+}
+
+/// Counts, decodes, validates and rasterizes an interaction request (its
+/// wire bytes): everything a client's bytes reach before inference. Pure
+/// and synchronous, so the fuzz targets (`fuzz/`) drive exactly what the
+/// server runs.
 pub fn prepare_interaction(
-    req: &api::PredictInteractionRequest,
+    bytes: &[u8],
     air: &AirSpec,
     joint: &JointSpec,
     limits: &Limits,
+    budget: &DrawBudget,
 ) -> Result<PreparedInteraction, PipelineError> {
+    let req: api::PredictInteractionRequest = decode(bytes, limits)?;
+    let num_modes = match req.options.as_ref().map_or(0, |o| o.num_modes) {
+        0 => DEFAULT_JOINT_MODES,
+        n if n > MAX_JOINT_MODES => {
+            return Err(PipelineError::InvalidField {
+                field: "options.num_modes",
+                reason: format!("must be at most {MAX_JOINT_MODES}, got {n}"),
+            });
+        }
+        n => n,
+    } as usize;
+    let include_marginals = req.options.as_ref().is_some_and(|o| o.include_marginals);
     let scene = Scene::from_input(req.scene.as_ref(), limits, "scene")?;
+    check_cancel(budget)?;
     let pair = if req.agent_ids.is_empty() && !scene.objects_of_interest.is_empty() {
         scene.resolve_pair(&scene.objects_of_interest, "scene.womd_scenario.objects_of_interest")?
     } else {
         scene.resolve_pair(&req.agent_ids, "agent_ids")?
     };
     let (rows, bases) = if joint.raster_mode() == RasterMode::Rerasterized {
-        air.rows(&scene, &pair)?
+        air.rows_within(&scene, &pair, budget)?
     } else {
-        (joint.rows(&scene, pair, None)?, Vec::new())
+        (joint.rows_within(&scene, pair, None, budget)?, Vec::new())
     };
-    Ok(PreparedInteraction { scene, pair, rows, bases })
+    Ok(PreparedInteraction { scene, pair, num_modes, include_marginals, rows, bases })
 }
 
 /// The AIR² rows of a re-rasterized pair: each agent's base image with the
@@ -165,22 +234,50 @@ pub fn rerasterize(
     pair: [usize; 2],
     bases: &[crate::raster::Raster],
     air_out: &Outputs,
+    budget: &DrawBudget,
 ) -> Result<Rows, PipelineError> {
+    check_cancel(budget)?;
     let m = air.decode(scene, &pair, air_out);
     let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
-    Ok(joint.rows(scene, pair, Some((bases, futures)))?)
+    Ok(joint.rows_within(scene, pair, Some((bases, futures)), budget)?)
 }
 
-/// Decodes, validates and rasterizes a motion request: the scene, the
-/// agents to predict and their AIR rows in chunks of `chunk` images.
+/// A motion request made ready for inference.
+pub struct PreparedMotion {
+    pub scene: Scene,
+    pub targets: Vec<usize>,
+    /// AIR rows of the targets in chunks of `chunk` images.
+    pub chunks: Vec<Rows>,
+    pub max_modes: usize,
+}
+
+/// Counts, decodes, validates and rasterizes a motion request (its wire
+/// bytes): the scene, the agents to predict and their AIR rows in chunks of
+/// `chunk` images.
 pub fn prepare_motion(
-    req: &api::PredictMotionRequest,
+    bytes: &[u8],
     air: &AirSpec,
     limits: &Limits,
     max_agents: usize,
     chunk: usize,
-) -> Result<(Scene, Vec<usize>, Vec<Rows>), PipelineError> {
+    budget: &DrawBudget,
+) -> Result<PreparedMotion, PipelineError> {
+    let req: api::PredictMotionRequest = decode(bytes, limits)?;
+    if req.max_modes as usize > K {
+        return Err(PipelineError::InvalidField {
+            field: "max_modes",
+            reason: format!("must be at most {K}, got {}", req.max_modes),
+        });
+    }
+    if req.agent_ids.len() > max_agents {
+        return Err(PipelineError::InvalidField {
+            field: "agent_ids",
+            reason: format!("at most {max_agents} agents per request, got {}", req.agent_ids.len()),
+        });
+    }
+    let max_modes = if req.max_modes == 0 { K } else { req.max_modes as usize };
     let scene = Scene::from_input(req.scene.as_ref(), limits, "scene")?;
+    check_cancel(budget)?;
     let targets = if req.agent_ids.is_empty() && !scene.tracks_to_predict.is_empty() {
         scene.resolve_targets(&scene.tracks_to_predict, "scene.womd_scenario.tracks_to_predict")?
     } else if req.agent_ids.is_empty() {
@@ -199,9 +296,9 @@ pub fn prepare_motion(
     }
     let mut chunks = Vec::new();
     for c in targets.chunks(chunk.max(1)) {
-        chunks.push(air.rows(&scene, c)?.0);
+        chunks.push(air.rows_within(&scene, c, budget)?.0);
     }
-    Ok((scene, targets, chunks))
+    Ok(PreparedMotion { scene, targets, chunks, max_modes })
 }
 
 impl Pipeline {
@@ -231,29 +328,41 @@ impl Pipeline {
         std::iter::once(&self.air.spec.metadata).chain(self.joint.iter().map(|j| &j.spec.metadata)).collect()
     }
 
-    async fn admit(&self) -> Result<Slot, PipelineError> {
+    async fn admit(&self) -> Result<Arc<Slot>, PipelineError> {
         let admitted =
             self.admitted.clone().try_acquire_owned().map_err(|_| PipelineError::Overloaded(self.limits.max_queued))?;
         let started = Instant::now();
-        metrics::gauge!("air2_queued_requests").increment(1.0);
+        // A guard, not a decrement after the wait: a request dropped while
+        // it waits (deadline, hang-up) must leave the queue too.
+        let queued = Queued::enter();
         let running = self.queue_wait.wait(self.running.clone().acquire_owned()).await;
-        metrics::gauge!("air2_queued_requests").decrement(1.0);
+        drop(queued);
         let running = running
             .map_err(|waited| PipelineError::QueueTimeout(waited.as_millis() as u64))?
             .map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
         telemetry::observe_stage("admission", started.elapsed());
         metrics::gauge!("air2_in_flight_requests").increment(1.0);
-        Ok(Slot { _admitted: admitted, _running: running })
+        Ok(Arc::new(Slot { _admitted: admitted, _running: running }))
     }
 
-    /// Runs `f` on the blocking pool, at most `raster_workers` at once.
+    /// Runs `f` on the blocking pool, at most `raster_workers` at once. The
+    /// raster permit and the request's `slot` move into the task: they are
+    /// released when the work ends, even if the request was dropped before.
     async fn blocking<T: Send + 'static>(
         &self,
         stage: &'static str,
+        slot: &Arc<Slot>,
+        cancel: &Cancel,
         f: impl FnOnce() -> Result<T, PipelineError> + Send + 'static,
     ) -> Result<T, PipelineError> {
-        let _permit = self.raster.acquire().await.map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
+        let permit =
+            self.raster.clone().acquire_owned().await.map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
+        let (slot, cancel) = (slot.clone(), cancel.clone());
         let joined = tokio::task::spawn_blocking(move || {
+            let _held = (permit, slot);
+            if cancel.is_cancelled() {
+                return Err(PipelineError::Cancelled);
+            }
             let t = Instant::now();
             let r = f();
             telemetry::observe_stage(stage, t.elapsed());
@@ -266,34 +375,38 @@ impl Pipeline {
         })
     }
 
+    fn budget(&self, cancel: &Cancel) -> DrawBudget {
+        DrawBudget::new(self.limits.max_drawn_pixels, Some(cancel.clone()))
+    }
+
     pub async fn interaction(
         &self,
-        req: api::PredictInteractionRequest,
+        req: Encoded<api::PredictInteractionRequest>,
         deadline: Option<Instant>,
     ) -> Result<api::PredictInteractionResponse, PipelineError> {
-        let num_modes = match req.options.as_ref().map_or(0, |o| o.num_modes) {
-            0 => DEFAULT_JOINT_MODES,
-            n if n > MAX_JOINT_MODES => {
-                return Err(PipelineError::InvalidField {
-                    field: "options.num_modes",
-                    reason: format!("must be at most {MAX_JOINT_MODES}, got {n}"),
-                });
-            }
-            n => n,
-        } as usize;
-        let include_marginals = req.options.as_ref().is_some_and(|o| o.include_marginals);
-        let _slot = self.admit().await?;
+        let cancel = Cancel::new();
+        let _cancel_on_drop = cancel.guard();
+        let slot = self.admit().await?;
 
         let (scene_limits, air, joint) = (self.limits.scene.clone(), self.air.spec.clone(), self.joint[0].spec.clone());
         let rerasterized = joint.raster_mode() == RasterMode::Rerasterized;
-        let prepared = self.blocking("raster", move || prepare_interaction(&req, &air, &joint, &scene_limits)).await?;
-        let PreparedInteraction { scene, pair, rows, bases } = prepared;
+        let budget = self.budget(&cancel);
+        let prepared = self
+            .blocking("raster", &slot, &cancel, move || {
+                prepare_interaction(req.bytes(), &air, &joint, &scene_limits, &budget)
+            })
+            .await?;
+        let PreparedInteraction { scene, pair, num_modes, include_marginals, rows, bases } = prepared;
         let scene = Arc::new(scene);
 
         let joint_rows = if rerasterized {
             let out = self.air.batcher.submit(rows, deadline).await?;
             let (air, joint, scene) = (self.air.spec.clone(), self.joint[0].spec.clone(), scene.clone());
-            self.blocking("raster", move || rerasterize(&air, &joint, &scene, pair, &bases, &out)).await?
+            let budget = self.budget(&cancel);
+            self.blocking("raster", &slot, &cancel, move || {
+                rerasterize(&air, &joint, &scene, pair, &bases, &out, &budget)
+            })
+            .await?
         } else {
             rows
         };
@@ -312,65 +425,75 @@ impl Pipeline {
             outs.push(p.await?);
         }
 
-        let t = Instant::now();
-        let prediction = self.joint[0].spec.decode(&scene, pair, &outs, num_modes);
-        let ids = pair.map(|a| scene.agents[a].id);
-        let response = interaction_response(&self.joint[0].spec.metadata, ids, &prediction, include_marginals);
-        telemetry::observe_stage("postprocess", t.elapsed());
-        Ok(response)
+        // Joint decoding (with its collision checks) is CPU work: off the
+        // async threads like the rest.
+        let joint = self.joint[0].spec.clone();
+        self.blocking("postprocess", &slot, &cancel, move || {
+            let prediction = joint.decode(&scene, pair, &outs, num_modes);
+            let ids = pair.map(|a| scene.agents[a].id);
+            let mut response = interaction_response(&joint.metadata, ids, &prediction, include_marginals);
+            response.implausible_states_ignored = count_implausible(&scene);
+            Ok(response)
+        })
+        .await
     }
 
     pub async fn motion(
         &self,
-        req: api::PredictMotionRequest,
+        req: Encoded<api::PredictMotionRequest>,
         deadline: Option<Instant>,
     ) -> Result<api::PredictMotionResponse, PipelineError> {
-        if req.max_modes as usize > K {
-            return Err(PipelineError::InvalidField {
-                field: "max_modes",
-                reason: format!("must be at most {K}, got {}", req.max_modes),
-            });
-        }
-        if req.agent_ids.len() > self.limits.max_motion_agents {
-            return Err(PipelineError::InvalidField {
-                field: "agent_ids",
-                reason: format!(
-                    "at most {} agents per request, got {}",
-                    self.limits.max_motion_agents,
-                    req.agent_ids.len()
-                ),
-            });
-        }
-        let _slot = self.admit().await?;
+        let cancel = Cancel::new();
+        let _cancel_on_drop = cancel.guard();
+        let slot = self.admit().await?;
         let (scene_limits, air, max_agents) =
             (self.limits.scene.clone(), self.air.spec.clone(), self.limits.max_motion_agents);
         let chunk = self.limits.motion_chunk.max(1);
-        let max_modes = if req.max_modes == 0 { K } else { req.max_modes as usize };
-        let (scene, targets, chunks) = self
-            .blocking("raster", move || {
-                let (scene, targets, chunks) = prepare_motion(&req, &air, &scene_limits, max_agents, chunk)?;
-                Ok((Arc::new(scene), targets, chunks))
+        let budget = self.budget(&cancel);
+        let prepared = self
+            .blocking("raster", &slot, &cancel, move || {
+                prepare_motion(req.bytes(), &air, &scene_limits, max_agents, chunk, &budget)
             })
             .await?;
+        let PreparedMotion { scene, targets, chunks, max_modes } = prepared;
         let pending: Vec<_> = chunks.into_iter().map(|rows| self.air.batcher.submit(rows, deadline)).collect();
-        let t0 = Instant::now();
-        let mut marginals: Vec<Marginal> = Vec::with_capacity(targets.len());
-        let mut waited = std::time::Duration::ZERO;
-        for (p, agents) in pending.into_iter().zip(targets.chunks(chunk)) {
-            let w = Instant::now();
-            let out = p.await?;
-            waited += w.elapsed();
-            marginals.extend(self.air.spec.decode(&scene, agents, &out));
+        let mut outs = Vec::with_capacity(pending.len());
+        for p in pending {
+            outs.push(p.await?);
         }
-        let agents =
-            targets.iter().zip(&marginals).map(|(&a, m)| agent_prediction(scene.agents[a].id, m, max_modes)).collect();
-        telemetry::observe_stage("postprocess", t0.elapsed().saturating_sub(waited));
-        Ok(api::PredictMotionResponse { agents, model: Some(model_ref(&self.air.spec.metadata)) })
+        let air = self.air.spec.clone();
+        self.blocking("postprocess", &slot, &cancel, move || {
+            let mut marginals: Vec<Marginal> = Vec::with_capacity(targets.len());
+            for (out, agents) in outs.iter().zip(targets.chunks(chunk)) {
+                marginals.extend(air.decode(&scene, agents, out));
+            }
+            let agents = targets
+                .iter()
+                .zip(&marginals)
+                .map(|(&a, m)| agent_prediction(scene.agents[a].id, m, max_modes))
+                .collect();
+            Ok(api::PredictMotionResponse {
+                agents,
+                model: Some(model_ref(&air.metadata)),
+                implausible_states_ignored: count_implausible(&scene),
+            })
+        })
+        .await
     }
 
     pub fn model_info(&self) -> api::GetModelInfoResponse {
         api::GetModelInfoResponse { models: self.models().into_iter().map(model_info).collect() }
     }
+}
+
+/// The scene's physically impossible states (treated as invalid), for the
+/// response and `air2_implausible_states_total`.
+fn count_implausible(scene: &Scene) -> u32 {
+    let n = scene.implausible_count();
+    if n > 0 {
+        metrics::counter!("air2_implausible_states_total").increment(n as u64);
+    }
+    u32::try_from(n).unwrap_or(u32::MAX)
 }
 
 fn model_ref(m: &ModelMetadata) -> api::ModelRef {
@@ -416,6 +539,7 @@ fn interaction_response(
             Vec::new()
         },
         model: Some(model_ref(meta)),
+        implausible_states_ignored: 0,
     }
 }
 

@@ -19,12 +19,13 @@ use tonic_health::ServingStatus;
 
 use crate::contract::ModelKind;
 use crate::inference::{AirSpec, Backend, InferenceError, JointSpec, Rows, load_backend};
-use crate::proto::air2::v1::prediction_service_server::PredictionServiceServer;
 use crate::runtime::SessionOptions;
 
 use super::batcher::{BatchPolicy, Batcher};
 use super::config::Config;
-use super::grpc::{Service, State};
+use super::conn::{self, ConnLimits};
+use super::front::{FrontLayer, FrontLimits};
+use super::grpc::{self, State};
 use super::pipeline::{Pipeline, PipelineLimits, Served};
 use super::telemetry;
 
@@ -65,6 +66,12 @@ pub struct ModelSource {
 
 impl ModelSource {
     pub fn file(path: &std::path::Path) -> Result<Self, ServeError> {
+        // A FIFO or a device would block start-up (or never end) in read().
+        let meta = std::fs::metadata(path).map_err(|error| ServeError::ModelFile { path: path.into(), error })?;
+        if !meta.is_file() {
+            let error = std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a regular file");
+            return Err(ServeError::ModelFile { path: path.into(), error });
+        }
         let bytes = std::fs::read(path).map_err(|error| ServeError::ModelFile { path: path.into(), error })?;
         Ok(Self { name: path.display().to_string(), bytes: bytes.into() })
     }
@@ -152,7 +159,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
         let err = |error| ServeError::Model { source_name: source.name.clone(), error };
         let (meta, sessions) = open(source, ModelKind::Air2, cfg)?;
         let spec = JointSpec::new(meta).map_err(err)?;
-        spec.check_air(Some(&air_spec)).map_err(err)?;
+        spec.check_air(Some(&air_spec), Some(&crate::contract::sha256_hex(&sources.air.bytes))).map_err(err)?;
         if let Some(first) = joint.first() {
             first.spec.check_ensemble(&spec.metadata).map_err(err)?;
         }
@@ -174,6 +181,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
         raster_workers: cfg.raster_workers(),
         motion_chunk: cfg.batching.max_batch_size,
         max_motion_agents: cfg.server.max_motion_agents,
+        max_drawn_pixels: cfg.limits.max_drawn_pixels,
     };
     let pipeline = Pipeline::new(air, joint, limits);
     for m in pipeline.models() {
@@ -193,7 +201,9 @@ fn tls_config(cfg: &Config) -> Result<Option<ServerTlsConfig>, ServeError> {
     let read = |key: &str, p: &PathBuf| {
         std::fs::read(p).map_err(|e| ServeError::Tls(format!("server.tls.{key} {}: {e}", p.display())))
     };
-    let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read("cert", &t.cert)?, read("key", &t.key)?));
+    let mut tls = ServerTlsConfig::new()
+        .timeout(Duration::from_millis(cfg.server.handshake_timeout_ms))
+        .identity(Identity::from_pem(read("cert", &t.cert)?, read("key", &t.key)?));
     if let Some(ca) = &t.client_ca {
         tls = tls.client_ca_root(Certificate::from_pem(read("client_ca", ca)?));
     }
@@ -225,7 +235,10 @@ pub async fn serve(
     sources: ModelSources,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    // A config built in code (tests, library users) gets the same checks.
+    cfg.validate()?;
     telemetry::handle();
+    ignore_stray_signals();
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
     health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
@@ -240,14 +253,23 @@ pub async fn serve(
     let reflection_v1alpha = reflection().build_v1alpha().map_err(reflection_err)?;
 
     let state = Arc::new(State::default());
-    let service = PredictionServiceServer::new(Service::new(state.clone()))
-        .max_decoding_message_size(cfg.server.max_message_bytes)
-        .max_encoding_message_size(cfg.server.max_message_bytes);
+    let service = grpc::routes(state.clone(), cfg.server.max_message_bytes);
 
-    let mut builder = Server::builder();
+    let s = &cfg.server;
+    let secs = |n: u64| (n > 0).then(|| Duration::from_secs(n));
+    let mut builder = Server::builder()
+        .max_concurrent_streams(s.max_concurrent_streams)
+        .http2_keepalive_interval(secs(s.http2_keepalive_interval_s))
+        .http2_keepalive_timeout(Some(Duration::from_secs(s.http2_keepalive_timeout_s)));
     if let Some(tls) = tls_config(&cfg)? {
         builder = builder.tls_config(tls)?;
     }
+    let front = FrontLimits {
+        max_open_calls: s.max_open_calls,
+        max_request_memory_bytes: s.max_request_memory_bytes,
+        upload_timeout: Duration::from_secs(s.stalled_call_timeout_s),
+    };
+    let mut builder = builder.layer(FrontLayer::new(state.clone(), &front));
     let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
     let mut drain_grpc = drain_rx.clone();
     let router = builder
@@ -256,15 +278,17 @@ pub async fn serve(
         .add_service(reflection_v1alpha)
         .add_service(service);
     let local = grpc.local_addr().ok();
-    // TCP_NODELAY: a response is several small HTTP/2 frames, and Nagle's
-    // algorithm against the client's delayed ACK added ~40 ms per call.
-    let incoming = tonic::transport::server::TcpIncoming::from(grpc).with_nodelay(Some(true));
+    let incoming = conn::incoming(grpc, conn_limits(&cfg));
     let mut server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async move {
         let _ = drain_grpc.wait_for(|d| *d).await;
     }));
     let metrics_task = metrics.map(|l| {
         let mut drain = drain_rx.clone();
-        tokio::spawn(telemetry::serve_metrics(l, async move {
+        let limits = telemetry::MetricsLimits {
+            max_connections: cfg.server.metrics_max_connections,
+            header_timeout: Duration::from_millis(cfg.server.metrics_header_timeout_ms),
+        };
+        tokio::spawn(telemetry::serve_metrics(l, limits, async move {
             let _ = drain.wait_for(|d| *d).await;
         }))
     });
@@ -343,6 +367,62 @@ pub async fn serve(
         }
     }
     Ok(())
+}
+
+/// Descriptors kept free of gRPC connections: the metrics port's
+/// connections, model files, logs and the runtime's own.
+const RESERVED_FILES: u64 = 128;
+
+/// The connection limits in force: `server.max_connections`, lowered to
+/// what the open-file limit allows (raised to its hard limit first).
+fn conn_limits(cfg: &Config) -> ConnLimits {
+    let s = &cfg.server;
+    let mut max_connections = s.max_connections;
+    if let Some(files) = conn::raise_open_file_limit() {
+        let room = files.saturating_sub(RESERVED_FILES + s.metrics_max_connections as u64).max(1);
+        if (max_connections as u64) > room {
+            tracing::warn!(
+                configured = max_connections,
+                open_file_limit = files,
+                allowed = room,
+                "server.max_connections lowered to fit the open-file limit"
+            );
+            max_connections = room as usize;
+        }
+    }
+    ConnLimits {
+        max_connections,
+        handshake_timeout: Duration::from_millis(s.handshake_timeout_ms),
+        idle_timeout: (s.connection_idle_timeout_s > 0).then(|| Duration::from_secs(s.connection_idle_timeout_s)),
+        stall_timeout: Duration::from_secs(s.stalled_call_timeout_s),
+    }
+}
+
+/// Signals that end a process by default but mean nothing to this one
+/// (SIGHUP from a closed terminal, SIGUSR1/2 from a stray `kill`): logged
+/// and ignored, so they cannot drop requests in flight. Call once at
+/// start-up, inside the runtime.
+pub fn ignore_stray_signals() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        for (kind, name) in [
+            (SignalKind::hangup(), "SIGHUP"),
+            (SignalKind::user_defined1(), "SIGUSR1"),
+            (SignalKind::user_defined2(), "SIGUSR2"),
+        ] {
+            match signal(kind) {
+                Ok(mut s) => {
+                    tokio::spawn(async move {
+                        while s.recv().await.is_some() {
+                            tracing::warn!(signal = name, "ignored signal (SIGTERM or SIGINT drain the server)");
+                        }
+                    });
+                }
+                Err(e) => tracing::warn!(signal = name, error = %e, "could not install a handler"),
+            }
+        }
+    }
 }
 
 /// Resolves on SIGTERM or SIGINT.

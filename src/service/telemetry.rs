@@ -121,16 +121,64 @@ pub fn code_name(code: tonic::Code) -> &'static str {
     }
 }
 
-/// Serves `GET /metrics` on `addr` until `shutdown` resolves.
+/// Bounds of the metrics port (`server.metrics_*`).
+#[derive(Clone, Debug)]
+pub struct MetricsLimits {
+    pub max_connections: usize,
+    /// A connection must deliver its request's headers within this.
+    pub header_timeout: Duration,
+}
+
+/// Longest a metrics connection may live: a scrape takes milliseconds.
+const METRICS_CONNECTION_LIFETIME: Duration = Duration::from_secs(30);
+
+/// Serves `GET /metrics` on `listener` until `shutdown` resolves.
+///
+/// Its own accept loop rather than `axum::serve`, which sets no header
+/// timeout and no connection limit: silent connections could otherwise
+/// hold the port's descriptors forever. One request per connection (no
+/// keep-alive), so the header timeout covers a connection's whole idle time.
 pub async fn serve_metrics(
     listener: tokio::net::TcpListener,
+    limits: MetricsLimits,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    use hyper_util::service::TowerToHyperService;
     let handle = handle();
     let app = axum::Router::new()
         .route("/metrics", axum::routing::get(move || async move { handle.render() }))
         .route("/", axum::routing::get(|| async { "air2: metrics at /metrics\n" }));
-    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+    let slots = std::sync::Arc::new(tokio::sync::Semaphore::new(limits.max_connections));
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let (stream, _) = tokio::select! {
+            _ = &mut shutdown => return Ok(()),
+            accepted = listener.accept() => match accepted {
+                Ok(a) => a,
+                Err(e) => {
+                    tracing::warn!(error = %e, "metrics port: accept failed; pausing");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                }
+            },
+        };
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            drop(stream);
+            continue;
+        };
+        let service = TowerToHyperService::new(app.clone());
+        let header_timeout = limits.header_timeout;
+        tokio::spawn(async move {
+            let _slot = slot;
+            let conn = hyper::server::conn::http1::Builder::new()
+                .timer(TokioTimer::new())
+                .header_read_timeout(header_timeout)
+                .keep_alive(false)
+                .serve_connection(TokioIo::new(stream), service);
+            let _ = tokio::time::timeout(METRICS_CONNECTION_LIFETIME, conn).await;
+        });
+    }
 }
 
 /// Binds the metrics port (separately, so a bind failure is a start-up error).

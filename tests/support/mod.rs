@@ -165,6 +165,7 @@ pub fn health(addr: &str) -> bool {
 pub struct ServerProcess {
     pub child: std::process::Child,
     pub addr: String,
+    pub metrics: String,
 }
 
 impl Drop for ServerProcess {
@@ -180,11 +181,15 @@ pub fn start_process(extra_env: &[(&str, &str)]) -> ServerProcess {
     let addr = format!("127.0.0.1:{}", free_port());
     let metrics = format!("127.0.0.1:{}", free_port());
     let mut cmd = Command::new(BIN);
-    cmd.args(["serve", "--addr", &addr, "--metrics-addr", &metrics]).stdout(Stdio::null()).stderr(Stdio::null());
+    cmd.args(["serve", "--addr", &addr, "--metrics-addr", &metrics]).stdout(Stdio::null());
+    // AIR2_TEST_SERVER_LOG=1 shows the server's log while debugging a test.
+    if std::env::var_os("AIR2_TEST_SERVER_LOG").is_none() {
+        cmd.stderr(Stdio::null());
+    }
     for (k, v) in extra_env {
         cmd.env(k, v);
     }
-    let server = ServerProcess { child: cmd.spawn().unwrap(), addr };
+    let server = ServerProcess { child: cmd.spawn().unwrap(), addr, metrics };
     let t = Instant::now();
     while !health(&server.addr) {
         assert!(t.elapsed() < Duration::from_secs(120), "server did not become SERVING");

@@ -28,6 +28,7 @@ use air2::proto::air2::v1 as api;
 use air2::runtime::SessionOptions;
 use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
 use air2::service::Config;
+use air2::service::codec::Encoded;
 use air2::service::pipeline::Pipeline;
 use air2::service::server::{ModelSource, ModelSources, load_pipeline};
 
@@ -88,7 +89,8 @@ async fn joint(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPrediction> {
         agent_ids: ids.clone(),
         options: Some(api::InteractionOptions { num_modes: MODES as u32, include_marginals: false }),
     };
-    let r = p.interaction(req, None).await.with_context(|| format!("scenario {}", c.id))?;
+    // The pipeline takes requests still encoded, as the gRPC front hands them over.
+    let r = p.interaction(Encoded::from_message(&req), None).await.with_context(|| format!("scenario {}", c.id))?;
     Ok(ScenarioPrediction {
         scenario_id: c.id.clone(),
         object_ids: r.agent_ids,
@@ -106,7 +108,7 @@ async fn joint(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPrediction> {
 async fn marginal_product(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPrediction> {
     let ids = c.pair.map(|a| c.scene.agents[a].id).to_vec();
     let req = api::PredictMotionRequest { scene: scene_input(c), agent_ids: ids.clone(), max_modes: 0 };
-    let r = p.motion(req, None).await.with_context(|| format!("scenario {}", c.id))?;
+    let r = p.motion(Encoded::from_message(&req), None).await.with_context(|| format!("scenario {}", c.id))?;
     let (a, b) = (&r.agents[0].modes, &r.agents[1].modes);
     let mut cells: Vec<(f32, usize, usize)> = a
         .iter()

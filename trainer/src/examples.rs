@@ -16,6 +16,7 @@ use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 
 use air2::anchors::{MaskedTrajectory, is_corrupt};
+use air2::contract::{AirIdentity, sha256_hex};
 use air2::features::{FEATURE_LEN, FeatureLayout, agent_features};
 use air2::frame::{future_in_agent_frame, pair_kind};
 use air2::inference::AirModel;
@@ -50,6 +51,21 @@ pub struct ShardMeta {
     /// The AIR model (name, version) that drew re-rasterized partners.
     #[serde(default)]
     pub air_model: Option<(String, String)>,
+    /// `contract::sha256_hex` of that AIR model's file: with `air_model`
+    /// the identity an AIR² trained on this shard records
+    /// (`contract::AirIdentity`), so the server pairs it with no other AIR.
+    /// Absent in shards made before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub air_sha256: Option<String>,
+}
+
+impl ShardMeta {
+    /// The AIR model that drew this shard's partners, if it is recorded
+    /// in full.
+    pub fn air_identity(&self) -> Option<AirIdentity> {
+        let ((name, version), sha256) = (self.air_model.clone()?, self.air_sha256.clone()?);
+        Some(AirIdentity { name, version, sha256 })
+    }
 }
 
 /// One example, before it is written.
@@ -102,8 +118,10 @@ fn example(r: &Rasterizer, scene: &Scene, agent: usize, drawing: PartnerDrawing)
     Ok(Some(Example { image: bytes, features, agent_type, future, valid, partner_type, pair_kind: kind }))
 }
 
-/// Examples of one scene, and how many trajectories were dropped as corrupt.
-/// Re-rasterized pairs need the AIR model.
+/// Examples of one scene, and how many trajectories (pairs, for interaction
+/// shards) were dropped as corrupt: a corrupt future, or a physically
+/// impossible state in the history (see `air2::scene`). Re-rasterized pairs
+/// need the AIR model.
 pub fn scene_examples(
     r: &Rasterizer,
     scene: &Scene,
@@ -120,6 +138,15 @@ pub fn scene_examples(
         ShardKind::Marginal => {
             for &id in &scene.tracks_to_predict {
                 let Some(a) = scene.agent_index(id) else { continue };
+                // The server refuses to predict an agent with a perception
+                // glitch in its history, so no example is drawn from one.
+                // Checked first: a glitch now also makes the state invalid.
+                if let Some(g) = scene.implausible_in_history(a) {
+                    tracing::warn!(scenario = %scene.scenario_id, agent = id, field = %g.field, reason = %g.reason,
+                        "dropped: physically impossible state in the history");
+                    dropped += 1;
+                    continue;
+                }
                 if !scene.current_state(a).valid {
                     continue;
                 }
@@ -131,8 +158,20 @@ pub fn scene_examples(
             }
         }
         ShardKind::InteractionGreen | ShardKind::InteractionRerasterized => {
-            let Ok([a, b]) = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest") else {
-                return Ok((out, 0));
+            let [a, b] = match scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest") {
+                Ok(pair) => pair,
+                Err(e) => {
+                    // Refused as the server refuses it. A glitch in the
+                    // pair's history (the error names the state) is a
+                    // dropped pair; a scene without a predictable pair just
+                    // has none.
+                    let glitch = scene.implausible.iter().any(|g| g.field == e.field());
+                    if glitch {
+                        tracing::warn!(scenario = %scene.scenario_id, error = %e,
+                            "dropped: physically impossible state in the pair's history");
+                    }
+                    return Ok((out, usize::from(glitch)));
+                }
             };
             if corrupt(a) || corrupt(b) {
                 return Ok((out, 1));
@@ -182,13 +221,14 @@ pub fn write_shard(
 ) -> anyhow::Result<ShardMeta> {
     use rayon::prelude::*;
     let opts = SessionOptions { intra_threads: 1, spinning: false };
-    let (raster, air_model) = match air {
+    let (raster, air_model, air_sha256) = match air {
         Some(bytes) => {
             let m = AirModel::load(bytes, &opts)?;
-            (m.metadata.raster.clone(), Some((m.metadata.name.clone(), m.metadata.version.clone())))
+            let id = (m.metadata.name.clone(), m.metadata.version.clone());
+            (m.metadata.raster.clone(), Some(id), Some(sha256_hex(bytes)))
         }
         None if kind == ShardKind::InteractionRerasterized => bail!("re-rasterized examples need --air MODEL.onnx"),
-        None => (raster, None),
+        None => (raster, None, None),
     };
     let r = Rasterizer::new(raster.clone())?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -206,6 +246,7 @@ pub fn write_shard(
         dropped_corrupt: 0,
         sources: inputs.iter().map(|p| p.display().to_string()).collect(),
         air_model,
+        air_sha256,
     };
     // Files in chunks of 2 x cores: parallel reading and drawing, sequential
     // writing in file order, bounded memory.
@@ -333,5 +374,35 @@ impl Shard {
             points: std::array::from_fn(|t| [f[2 * t], f[2 * t + 1]]),
             valid: std::array::from_fn(|t| v[t]),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A perception glitch in the history of an agent to predict drops its
+    /// examples, as the server refuses to predict it; one on another track
+    /// only makes that state invalid.
+    #[test]
+    fn a_glitch_in_a_predicted_history_drops_the_example_and_is_counted() {
+        let r = Rasterizer::new(RasterConfig::default()).unwrap();
+        let base = air2::fixture::scenario(&air2::fixture::FixtureSpec::small(5));
+        let run = |t: Option<usize>, kind| {
+            let mut s = base.clone();
+            if let Some(t) = t {
+                s.tracks[t].states[6].velocity_x = Some(108.0);
+            }
+            let scene = Scene::from_womd(&s, &Limits::default(), "s").unwrap();
+            let (examples, dropped) = scene_examples(&r, &scene, kind, None).unwrap();
+            (examples.len(), dropped)
+        };
+        // Tracks 0 and 1 are the pair and the tracks to predict.
+        for kind in [ShardKind::Marginal, ShardKind::InteractionGreen] {
+            assert_eq!(run(None, kind), (2, 0), "{kind:?}");
+            assert_eq!(run(Some(3), kind), (2, 0), "{kind:?}: a background glitch");
+        }
+        assert_eq!(run(Some(0), ShardKind::Marginal), (1, 1));
+        assert_eq!(run(Some(1), ShardKind::InteractionGreen), (0, 1));
     }
 }

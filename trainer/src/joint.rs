@@ -33,14 +33,14 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use air2::anchors::{AnchorSet, K};
-use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
+use air2::contract::{AirIdentity, METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
 use air2::features::FEATURE_LEN;
 use air2::frame::PAIR_KINDS;
 use air2::onnx::{Dim, GraphBuilder};
 use air2::raster::unit;
 use air2::scene::{AgentType, FUTURE_STEPS};
 
-use crate::examples::{Shard, ShardKind};
+use crate::examples::{Shard, ShardKind, ShardMeta};
 use crate::model::{AirNet, AirOutput, Constants, SHARED, linear, onnx_select};
 use crate::train::{TouchParams, checkpoint, learning_rate, masked_sq_error, pick_mode, progress, resume_from};
 
@@ -307,6 +307,12 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
         bail!("train-air2 needs interaction shards of one kind (green or re-rasterized) and one raster config");
     }
     let raster_mode = if mode == ShardKind::InteractionGreen { RasterMode::Green } else { RasterMode::Rerasterized };
+    // Which AIR model drew the partners: the model records it, and the
+    // server serves it with that AIR model only.
+    let partner_air = match raster_mode {
+        RasterMode::Green => None,
+        RasterMode::Rerasterized => Some(shards_air(shards.iter().map(|s| &s.meta), &cfg.shards)?),
+    };
     // Pairs, grouped by the pair's rarer type (cyclist > pedestrian > vehicle)
     // and sampled with equal probability per group.
     let mut by_class: [Vec<Pair>; 3] = Default::default();
@@ -395,7 +401,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
     let valid = model.valid();
     let path = out.join("air2.onnx");
-    export(cfg, &valid, &anchors, &raster, raster_mode, &path)?;
+    export(cfg, &valid, &anchors, &raster, raster_mode, partner_air.as_ref(), &path)?;
     let first: Vec<Pair> = by_class.iter().flatten().take(2).copied().collect();
     let diff = verify_export(&valid, &consts, &std::fs::read(&path)?, &shards, &first)?;
     tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime joint logits on shard pairs");
@@ -452,16 +458,47 @@ fn verify_export(
         .fold(0.0, f32::max))
 }
 
+/// The one AIR model that drew the partners of every re-rasterized shard
+/// (`paths`, in the same order, for errors).
+fn shards_air<'a>(shards: impl IntoIterator<Item = &'a ShardMeta>, paths: &[PathBuf]) -> anyhow::Result<AirIdentity> {
+    let mut found: Option<(AirIdentity, &PathBuf)> = None;
+    for (meta, path) in shards.into_iter().zip(paths) {
+        let Some(id) = meta.air_identity() else {
+            bail!(
+                "{}: the shard does not record the sha256 of the AIR model that drew its partners (made by an older \
+                 air2-train); make it again with `examples --kind interaction-rerasterized --air AIR.onnx`",
+                path.display()
+            );
+        };
+        match &found {
+            Some((first, p)) if *first != id => bail!(
+                "{} and {} were drawn by different AIR models ({first}; {id}): an AIR² is served with one",
+                p.display(),
+                path.display()
+            ),
+            Some(_) => {}
+            None => found = Some((id, path)),
+        }
+    }
+    Ok(found.context("no shards")?.0)
+}
+
+/// Writes the ONNX model of `model` with its contract; `partner_air` is the
+/// AIR model that drew the training images of a re-rasterized model.
 pub fn export(
     cfg: &Air2Config,
     model: &Air2Net,
     anchors: &AnchorSet,
     raster: &air2::raster::RasterConfig,
     raster_mode: RasterMode,
+    partner_air: Option<&AirIdentity>,
     path: &Path,
 ) -> anyhow::Result<()> {
     let mut meta = ModelMetadata::new(ModelKind::Air2, &cfg.name, &cfg.version, raster.clone(), anchors.clone());
     meta.raster_mode = Some(raster_mode);
+    if let Some(air) = partner_air {
+        meta.set_partner_air(air.clone())?;
+    }
     meta.training =
         serde_json::json!({ "config": cfg, "weights": {"w_cls": cfg.w_cls, "w_reg": cfg.w_reg, "w_m": cfg.w_m} });
     meta.check()?;
@@ -481,6 +518,40 @@ mod tests {
     use air2::anchors::TypeAnchors;
     use burn::tensor::Distribution;
     use ort::value::Tensor as OrtTensor;
+
+    #[test]
+    fn a_rerasterized_run_records_the_one_air_model_of_its_shards() {
+        let shard = |air: Option<(&str, &str)>, sha: Option<&str>| ShardMeta {
+            kind: ShardKind::InteractionRerasterized,
+            rows: 0,
+            raster: air2::raster::RasterConfig::default(),
+            features: air2::features::FeatureLayout::current(),
+            rows_per_type: [0; 3],
+            dropped_corrupt: 0,
+            sources: vec![],
+            air_model: air.map(|(n, v)| (n.into(), v.into())),
+            air_sha256: sha.map(Into::into),
+        };
+        let sha = air2::contract::sha256_hex(b"air");
+        let paths: Vec<PathBuf> = ["a", "b"].map(PathBuf::from).into();
+        let a = shard(Some(("air", "1")), Some(&sha));
+        let id = shards_air([&a, &a.clone()], &paths).unwrap();
+        assert_eq!(id, AirIdentity { name: "air".into(), version: "1".into(), sha256: sha.clone() });
+        let other = shard(Some(("air", "2")), Some(&sha));
+        let e = shards_air([&a, &other], &paths).unwrap_err().to_string();
+        assert!(e.contains("different AIR models") && e.contains("version 1 ") && e.contains("version 2 "), "{e}");
+        // A shard made before the digest was recorded cannot say which file.
+        let old = shard(Some(("air", "1")), None);
+        assert!(shards_air([&a, &old], &paths).unwrap_err().to_string().contains("b: the shard does not record"));
+        // The trainer's metadata carries it; the server checks it.
+        let mut meta = ModelMetadata::new(ModelKind::Air2, "j", "1", a.raster.clone(), anchor_set());
+        meta.raster_mode = Some(RasterMode::Rerasterized);
+        meta.set_partner_air(id.clone()).unwrap();
+        let mut air = ModelMetadata::new(ModelKind::Air, "air", "1", a.raster.clone(), anchor_set());
+        meta.check_partner_air(&air, &sha).unwrap();
+        air.version = "2".into();
+        assert!(meta.check_partner_air(&air, &sha).is_err());
+    }
 
     fn anchor_set() -> AnchorSet {
         let head = |n: usize| {

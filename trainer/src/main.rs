@@ -10,6 +10,7 @@ mod examples;
 mod joint;
 mod model;
 mod plot;
+mod record_air;
 mod score;
 mod sensitivity;
 mod simulate;
@@ -157,6 +158,26 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Record in a re-rasterized AIR² model which AIR model drew its
+    /// training images (its name, version and the sha256 of its file), for a
+    /// model exported before train-air2 recorded it; writes a copy with the
+    /// record and --version, graph and weights unchanged. The server serves
+    /// a re-rasterized AIR² only with the AIR model it records.
+    RecordAir {
+        /// The re-rasterized AIR² model (.onnx).
+        #[arg(long)]
+        air2: PathBuf,
+        /// The AIR model (.onnx) whose predictions drew its training images
+        /// (the `--air` of `examples --kind interaction-rerasterized`).
+        #[arg(long)]
+        air: PathBuf,
+        /// Version of the written model (bump it: the file changes).
+        #[arg(long)]
+        version: String,
+        /// The model to write (.onnx; may be --air2 itself).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Score joint predictions with the official WOMD interaction metrics
     /// (minADE, minFDE, miss rate, overlap rate, mAP per type and horizon);
     /// prints the metrics JSON.
@@ -255,6 +276,9 @@ fn main() -> anyhow::Result<()> {
         }),
         Command::Sensitivity { input: ModelsOnScenes { models, scenarios }, alpha, out } => {
             sensitivity::run(&sensitivity::SensitivityArgs { models, scenarios, alpha, out })
+        }
+        Command::RecordAir { air2, air, version, out } => {
+            record_air::run(&record_air::RecordAirArgs { air2, air, version, out })
         }
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
         Command::Anchors { shards, out, png, seed } => {

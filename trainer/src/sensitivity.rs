@@ -19,7 +19,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use air2::contract::{Decoding, ModelMetadata};
+use air2::contract::{Decoding, ModelMetadata, sha256_hex};
 use air2::frame::{AgentFrame, future_in_agent_frame};
 use air2::inference::{AirModel, JointModel};
 use air2::motion_metrics::{JointMode, MetricsConfig, Predictions, ScenarioPrediction, score};
@@ -214,6 +214,10 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
     let opts = SessionOptions::default();
     // The losses are defined on the plain softmax: drop any fitted decoding.
     let mut meta = ModelMetadata::from_onnx(&joint_models[0].0.bytes)?;
+    // JointModel::load checks the raster config only: the identity of the
+    // AIR model is checked here, as the server does.
+    let air_meta = ModelMetadata::from_onnx(&air.bytes).with_context(|| air.name.clone())?;
+    meta.check_partner_air(&air_meta, &sha256_hex(&air.bytes)).with_context(|| joint_models[0].0.name.clone())?;
     meta.decoding = Decoding::default();
     let bytes = meta.write_into_onnx(&joint_models[0].0.bytes)?;
     let mut model = JointModel::load(&bytes, Some(AirModel::load(&air.bytes, &opts)?), &opts)?;
