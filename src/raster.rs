@@ -663,9 +663,8 @@ enum Stop {
     TooMuch,
 }
 
-/// Units of work (pixels plotted, plus one per segment or shape; a polyline's
-/// points) between two looks at the cancel flag: a relaxed atomic load each
-/// few microseconds.
+/// Pixels plotted (or, in a polyline, points passed) between two looks at
+/// the cancel flag: a relaxed atomic load every few microseconds of drawing.
 const POLL_EVERY: u64 = 4096;
 
 /// Counts an image's pixels against its [`DrawBudget`].
@@ -673,30 +672,36 @@ struct Meter<'a> {
     drawn: u64,
     limit: u64,
     cancel: Option<&'a Cancel>,
-    until_poll: u64,
+    /// The next count at which to compare with the limit and poll: one test
+    /// per charge does both.
+    next_check: u64,
 }
 
 impl<'a> Meter<'a> {
     fn new(budget: &'a DrawBudget) -> Self {
-        Self { drawn: 0, limit: budget.max_pixels, cancel: budget.cancel.as_ref(), until_poll: POLL_EVERY }
+        let mut meter = Self { drawn: 0, limit: budget.max_pixels, cancel: budget.cancel.as_ref(), next_check: 0 };
+        meter.schedule();
+        meter
+    }
+
+    fn schedule(&mut self) {
+        self.next_check = self.limit.saturating_add(1).min(self.drawn.saturating_add(POLL_EVERY));
     }
 
     /// Called before drawing what plots `pixels`, so an image is refused
-    /// before the segment or shape that would take it past the limit. The
-    /// extra unit per call is the call's own work, so thousands of shapes of
-    /// no pixels poll the flag too.
+    /// before the segment or shape that would take it past the limit.
     #[inline]
     fn charge(&mut self, pixels: u64) -> Result<(), Stop> {
         self.drawn = self.drawn.saturating_add(pixels);
+        if self.drawn < self.next_check { Ok(()) } else { self.check() }
+    }
+
+    #[cold]
+    fn check(&mut self) -> Result<(), Stop> {
         if self.drawn > self.limit {
             return Err(Stop::TooMuch);
         }
-        let work = pixels.saturating_add(1);
-        if work < self.until_poll {
-            self.until_poll -= work;
-            return Ok(());
-        }
-        self.until_poll = POLL_EVERY;
+        self.schedule();
         self.poll()
     }
 
@@ -834,7 +839,9 @@ impl LinePainter<'_, '_, '_> {
                 hi = hi.min((q.ceil() as i32).saturating_add(1));
             }
         }
-        self.meter.charge((i64::from(hi) - i64::from(lo) + 1).max(0) as u64)?;
+        if hi >= lo {
+            self.meter.charge((hi - lo + 1) as u64)?;
+        }
         for x in lo..=hi {
             let y = y0 + gradient * (x as f32 - x0);
             let yf = y.floor();

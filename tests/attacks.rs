@@ -209,6 +209,7 @@ async fn abandoned_requests_stop_costing_cpu() {
     let cpu = cpu_seconds(&server);
     tokio::time::sleep(Duration::from_secs(1)).await;
     let busy = cpu_seconds(&server) - cpu;
+    eprintln!("abandoned: {busy:.2} CPU-s in the second after 300 clients left");
     assert!(busy < 0.3, "the server kept working for clients that left: {busy} CPU-s in 1 s");
     let m = scrape(&server.metrics).await;
     assert_eq!(sample(&m, "air2_in_flight_requests", &[]), 0.0);
@@ -262,6 +263,7 @@ async fn refused_requests_do_not_amplify_memory() {
         assert!(msg.contains("exceeds the limit"), "{name}: {msg}");
     }
     let (_, after) = memory_mb(&server);
+    eprintln!("amplification: peak RSS {before} -> {after} MiB over 12 refused 6-12 MiB requests");
     assert!(after < before + 200, "peak RSS went from {before} to {after} MiB");
     normal_call_ok(&server.addr).await;
 }
@@ -301,6 +303,7 @@ async fn half_sent_uploads_and_unread_answers_are_bounded() {
         held.push(send);
     }
     let (rss, peak) = memory_mb(&server);
+    eprintln!("half-sent uploads: peak RSS {before} -> {peak} MiB, {refused} of 128 refused");
     assert!(peak < before + 200, "buffered uploads took RSS from {before} to {peak} MiB (now {rss})");
     assert!(refused > 0, "uploads past the request memory are refused with RESOURCE_EXHAUSTED");
     // A client that never reads: answers that cannot be sent stay bounded.
@@ -317,6 +320,7 @@ async fn half_sent_uploads_and_unread_answers_are_bounded() {
     }
     tokio::time::sleep(Duration::from_secs(2)).await;
     let (_, peak) = memory_mb(&server);
+    eprintln!("unread answers: peak RSS {before} -> {peak} MiB for 1280 unread GetModelInfo calls");
     assert!(peak < before + 200, "unread answers took RSS from {before} to {peak} MiB");
     drop(waiting);
     drop(held);

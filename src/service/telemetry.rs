@@ -4,14 +4,23 @@
 //! Metrics go through the `metrics` facade into one process-wide Prometheus
 //! recorder; `serve_metrics` answers `GET /metrics` on its own port. Names:
 //! - `air2_requests_total{method, code}`: answered requests by gRPC code;
-//! - `air2_request_duration_seconds{method}`: end to end, in the handler;
+//! - `air2_request_duration_seconds{method}`: end to end, from the call's
+//!   headers (`service::front`);
 //! - `air2_stage_duration_seconds{stage}`: `admission` (waiting for a
 //!   pipeline slot), `raster` (decode, validate, rasterize), `batch_wait`
 //!   (waiting to be batched), `inference` (one ONNX Runtime call),
 //!   `postprocess` (decoding to the response);
 //! - `air2_batch_size{model}`: images per ONNX Runtime call;
 //! - `air2_in_flight_requests`, `air2_queued_requests`: gauges;
-//! - `air2_model_info{role, name, version, kind, raster_mode}`: 1 per model.
+//! - `air2_model_info{role, name, version, kind, raster_mode}`: 1 per model;
+//! - `air2_open_connections`, `air2_connection_limit`: gauges;
+//!   `air2_connections_refused_total` (over the limit),
+//!   `air2_connections_closed_total{reason}` (handshake timeout, idle
+//!   timeout, answers unread), `air2_accept_errors_total`;
+//! - `air2_request_memory_refusals_total`: uploads refused because
+//!   `server.max_request_memory_bytes` was in use;
+//! - `air2_implausible_states_total`: physically impossible states of
+//!   agents not being predicted, ignored (treated as invalid).
 
 use std::net::SocketAddr;
 use std::sync::OnceLock;
