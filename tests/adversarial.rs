@@ -17,7 +17,7 @@ use air2::proto::air2::v1 as api;
 use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
 use bytes::{Buf, BufMut};
 use prost::Message;
-use support::{ServerProcess, snapshot, snapshot_request, start_process, womd_records, womd_request};
+use support::{ServerProcess, memory_mb, snapshot, snapshot_request, start_process, womd_records, womd_request};
 use tonic::Code;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::transport::Channel;
@@ -27,16 +27,6 @@ use tonic::transport::Channel;
 const BOUND: Duration = Duration::from_secs(15);
 /// The server's peak resident memory after all cases.
 const MAX_PEAK_RSS_MB: u64 = 1024;
-
-/// (VmRSS, VmHWM) in MiB.
-fn memory_mb(server: &ServerProcess) -> (u64, u64) {
-    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
-    let field = |name: &str| {
-        let line = status.lines().find(|l| l.starts_with(name)).unwrap();
-        line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
-    };
-    (field("VmRSS:"), field("VmHWM:"))
-}
 
 fn is_running(server: &mut ServerProcess) -> bool {
     server.child.try_wait().unwrap().is_none()

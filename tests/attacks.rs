@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use air2::proto::air2::v1 as api;
 use bytes::Bytes;
 use prost::Message;
-use support::{ServerProcess, snapshot, snapshot_request, start_process};
+use support::{ServerProcess, memory_mb, snapshot, snapshot_request, start_process};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -30,16 +30,6 @@ fn cpu_seconds(server: &ServerProcess) -> f64 {
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
     ticks / 100.0
-}
-
-/// (VmRSS, VmHWM) in MiB.
-fn memory_mb(server: &ServerProcess) -> (u64, u64) {
-    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
-    let field = |name: &str| {
-        let line = status.lines().find(|l| l.starts_with(name)).unwrap();
-        line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
-    };
-    (field("VmRSS:"), field("VmHWM:"))
 }
 
 /// A gRPC message frame: flag, 4-byte length, payload.

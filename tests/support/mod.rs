@@ -175,6 +175,16 @@ impl Drop for ServerProcess {
     }
 }
 
+/// The process's (VmRSS, VmHWM) in MiB, from /proc.
+pub fn memory_mb(server: &ServerProcess) -> (u64, u64) {
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
+    let field = |name: &str| {
+        let line = status.lines().find(|l| l.starts_with(name)).unwrap();
+        line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
 /// Starts `air2 serve` with `extra_env` and waits until it is SERVING.
 pub fn start_process(extra_env: &[(&str, &str)]) -> ServerProcess {
     use std::process::{Command, Stdio};
