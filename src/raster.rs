@@ -817,14 +817,14 @@ impl LinePainter<'_, '_, '_> {
         let (mut from, mut to) = (x0.round() as i32, x1.round() as i32);
         if !with_end {
             // After the swap the end point is the left end when reversed.
-            if reversed { from += 1 } else { to -= 1 }
+            if reversed { from = from.saturating_add(1) } else { to = to.saturating_sub(1) }
         }
         let (major, minor) = if steep { (self.height, self.width) } else { (self.width, self.height) };
         let gradient = if x1 - x0 > 1e-6 { (y1 - y0) / (x1 - x0) } else { 0.0 };
         let (mut lo, mut hi) = (from.max(0), to.min(major - 1));
         // Short segments (most of a map's) are walked whole: clipping costs
         // two divisions, more than the few steps it could save.
-        if hi > lo + 16 && gradient != 0.0 {
+        if hi > lo.saturating_add(16) && gradient != 0.0 {
             // Only steps whose row lands in [-1, minor) plot anything: solve
             // the line for the steps a margin outside those rows. The margin
             // covers the f32 rounding of the loop's own `y` at these
@@ -1112,6 +1112,8 @@ mod tests {
     fn real_scenes(file: &str) -> Option<impl Iterator<Item = Scene>> {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/womd").join(file);
         let Ok(records) = crate::tfrecord::RecordReader::open(&path) else {
+            // A user's clone has no ../shared; CI must have it.
+            assert!(std::env::var_os("CI").is_none(), "CI is set but {} is missing", path.display());
             eprintln!("skipping: {} not found", path.display());
             return None;
         };

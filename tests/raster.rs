@@ -382,20 +382,3 @@ fn the_first_signal_listed_for_a_lane_colours_it() {
     assert_eq!(img.rgb(200, 187), palette.signal_go, "lane 12");
     assert_eq!(img.rgb(200, 212), palette.lane_surface_street, "lane 14 has no signal");
 }
-
-#[test]
-#[ignore]
-fn zz_tmp_render_loop() {
-    let r = rasterizer();
-    let s = Scene::from_womd(&fixture::scenario(&FixtureSpec::womd_sized(3)), &Limits::default(), "s").unwrap();
-    let small = Scene::from_womd(&fixture::scenario(&FixtureSpec::small(1)), &Limits::default(), "s").unwrap();
-    zz_tmp_loop(&r, &s, &small);
-}
-
-#[inline(never)]
-fn zz_tmp_loop(r: &Rasterizer, s: &Scene, small: &Scene) {
-    for _ in 0..20 {
-        std::hint::black_box(r.render(std::hint::black_box(s), 0, None).unwrap());
-        std::hint::black_box(r.render(std::hint::black_box(small), 0, None).unwrap());
-    }
-}
