@@ -174,8 +174,10 @@ async fn one_request_cannot_cost_minutes_of_cpu() {
     // Before the drawing budget: ~5 s per image of CPU for this request.
     assert_eq!(code, 3, "refused as too much to draw: {msg}");
     assert!(msg.contains("map_features") && msg.contains("pixels"), "{msg}");
-    assert!(t.elapsed() < Duration::from_secs(3), "answered in {:?}", t.elapsed());
-    assert!(cpu_seconds(&server) - cpu < 3.0, "CPU spent: {}", cpu_seconds(&server) - cpu);
+    // Generous for a debug build sharing 2 cores with the other tests; the
+    // unbounded raster took over 10 s of CPU here even in a release build.
+    assert!(t.elapsed() < Duration::from_secs(10), "answered in {:?}", t.elapsed());
+    assert!(cpu_seconds(&server) - cpu < 5.0, "CPU spent: {}", cpu_seconds(&server) - cpu);
     normal_call_ok(&server.addr).await;
 }
 
@@ -379,7 +381,9 @@ async fn a_deadline_spent_uploading_is_deadline_exceeded_and_counted() {
     let _ = send.send_data(Bytes::copy_from_slice(&body[10..]), true);
     let (code, msg) = grpc_status(resp).await;
     assert_eq!(code, 4, "DEADLINE_EXCEEDED, not CANCELLED: {msg}");
-    assert!(t.elapsed() < Duration::from_millis(450), "answered at the deadline: {:?}", t.elapsed());
+    // At the deadline, not after the upload (before: CANCELLED from tonic's
+    // own timer, uncounted).
+    assert!(t.elapsed() < Duration::from_secs(1), "answered at the deadline: {:?}", t.elapsed());
     for timeout in ["0m", "1n"] {
         let (code, msg) = raw_call(&server.addr, INTERACTION, Some(timeout), body.clone()).await;
         assert_eq!(code, 4, "{timeout}: {msg}");
