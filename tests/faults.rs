@@ -163,6 +163,15 @@ async fn clients_that_hang_up_mid_request_leak_nothing() {
         assert!(t.elapsed() < Duration::from_secs(5), "calls still counted active after their clients left");
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
+    // Abandoned work keeps its slot until it stops (so it can never run
+    // beside more admitted work than the limits allow), and it stops soon:
+    // it is cancelled.
+    let pipeline = h.state.pipeline.get().unwrap().clone();
+    let t = Instant::now();
+    while pipeline.admitted() != 0 {
+        assert!(t.elapsed() < Duration::from_secs(5), "abandoned work still holds slots after 5 s");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     // Every slot is free again: a burst of exactly the admission capacity is
     // served without any RESOURCE_EXHAUSTED.
     let tasks: Vec<_> = (0..max_concurrent + max_queued)

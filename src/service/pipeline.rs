@@ -323,6 +323,13 @@ impl Pipeline {
         }
     }
 
+    /// Requests holding an admission slot (queued or running), including
+    /// work on the blocking pool whose client has already gone: it keeps
+    /// its slot until it stops.
+    pub fn admitted(&self) -> usize {
+        (self.limits.max_concurrent + self.limits.max_queued).saturating_sub(self.admitted.available_permits())
+    }
+
     /// Every model's metadata: AIR first, then each AIR² member.
     pub fn models(&self) -> Vec<&ModelMetadata> {
         std::iter::once(&self.air.spec.metadata).chain(self.joint.iter().map(|j| &j.spec.metadata)).collect()
