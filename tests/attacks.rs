@@ -139,6 +139,21 @@ fn sample(text: &str, metric: &str, labels: &[&str]) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// A normal request is served within `limit`: what an attacker's calls held
+/// is given back once its connections are gone (which the server notices a
+/// moment after the client drops them).
+async fn served_within(addr: &str, limit: Duration) {
+    let t = Instant::now();
+    loop {
+        let (code, msg) = raw_call(addr, INTERACTION, Some("10S"), frame(&interaction_bytes())).await;
+        if code == 0 {
+            return;
+        }
+        assert!(code == 8 && t.elapsed() < limit, "a normal request is served within {limit:?}: {code} {msg}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 fn interaction_bytes() -> Vec<u8> {
     snapshot_request(snapshot(), vec![1, 2]).encode_to_vec()
 }
@@ -316,7 +331,7 @@ async fn half_sent_uploads_and_unread_answers_are_bounded() {
     assert!(peak < before + 200, "unread answers took RSS from {before} to {peak} MiB");
     drop(waiting);
     drop(held);
-    normal_call_ok(&server.addr).await;
+    served_within(&server.addr, Duration::from_secs(3)).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
