@@ -86,16 +86,18 @@ impl Service {
             .map(str::to_owned)
             .unwrap_or_else(|| self.next_id.fetch_add(1, Ordering::Relaxed).to_string());
         let span = tracing::info_span!("request", method, request_id = %id);
-        let deadline = match (&front, request.metadata().get("grpc-timeout").map(|v| parse_grpc_timeout(v.as_bytes())))
-        {
-            (Some(f), _) => f.deadline,
-            (None, None) => None,
-            (None, Some(Some(d))) => Some(started + d.saturating_sub(DEADLINE_MARGIN)),
-            (None, Some(None)) => {
-                let s = Status::invalid_argument("grpc-timeout header: malformed");
-                telemetry::observe_request(method, s.code(), started.elapsed());
-                return Err(s);
-            }
+        // The front has read `grpc-timeout` already; only a direct call reads it here.
+        let deadline = match &front {
+            Some(f) => f.deadline,
+            None => match request.metadata().get("grpc-timeout").map(|v| parse_grpc_timeout(v.as_bytes())) {
+                None => None,
+                Some(Some(d)) => Some(started + d.saturating_sub(DEADLINE_MARGIN)),
+                Some(None) => {
+                    let s = Status::invalid_argument("grpc-timeout header: malformed");
+                    telemetry::observe_request(method, s.code(), started.elapsed());
+                    return Err(s);
+                }
+            },
         };
         let result = async {
             let Some(pipeline) = self.state.pipeline.get().cloned() else {
