@@ -12,10 +12,19 @@
 //!
 //! Heads are padded to [`K`] = 32 slots: real anchors occupy the first
 //! `count` slots, the rest are zeros and masked out ([`TypeAnchors::slot_mask`]).
+//!
+//! An anchor is an offset from a [`AnchorBase`]: the agent-frame origin (the
+//! paper's anchors) or the agent's constant-velocity extrapolation, a
+//! kinematic prior computed from the feature vector. With the latter the
+//! K-Means runs on the futures' deviations from constant velocity, so one
+//! anchor is "keeps going" at every speed and the others are the ways real
+//! agents deviate from it (braking, turning, pulling away). The base travels
+//! in the anchor set, so trainer and graph add the same offsets.
 
 use serde::{Deserialize, Serialize};
 
-use crate::scene::{AgentType, FUTURE_STEPS};
+use crate::features::{FEATURE_LEN, FeatureLayout};
+use crate::scene::{AgentType, FUTURE_STEPS, STEP_SECONDS};
 
 /// Anchor slots per head (the largest per-type count).
 pub const K: usize = 32;
@@ -411,6 +420,74 @@ impl TryFrom<TypeAnchorsRepr> for TypeAnchors {
     }
 }
 
+/// What a trajectory is the anchor plus residual *on*: an offset per future
+/// step, a linear function of the agent's feature vector, which the network
+/// graph adds to every mode (`features @ matrix()`) and the trainer
+/// subtracts from the ground truth before fitting and assigning anchors.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AnchorBase {
+    /// No offset: trajectory = anchor + residual (the paper's anchors, and
+    /// every model exported before the base existed).
+    #[default]
+    Origin,
+    /// Constant velocity: trajectory = v t + anchor + residual, with v the
+    /// agent-frame velocity of the newest past step (0.1 s ago, the feature
+    /// slots `velocity_x` / `velocity_y`; the current step is the frame's
+    /// origin and carries no velocity in the vector). An invalid newest past
+    /// step holds 0 there, so its base is the origin.
+    LastVelocity,
+}
+
+impl AnchorBase {
+    /// Feature indices of the velocity the base extrapolates, if any.
+    fn velocity_slots(self) -> Option<(usize, usize)> {
+        let l = FeatureLayout::current();
+        match self {
+            Self::Origin => None,
+            Self::LastVelocity => Some((l.velocity_x.end() - 1, l.velocity_y.end() - 1)),
+        }
+    }
+
+    /// The base as a linear map, row-major `[FEATURE_LEN, FUTURE_STEPS * 2]`:
+    /// `offsets = features @ matrix`, point `i` in columns `2i` (x), `2i+1`
+    /// (y). All zeros for [`AnchorBase::Origin`].
+    pub fn matrix(self) -> Vec<f32> {
+        let mut m = vec![0f32; FEATURE_LEN * FUTURE_STEPS * 2];
+        if let Some((vx, vy)) = self.velocity_slots() {
+            for i in 0..FUTURE_STEPS {
+                let t = (i + 1) as f32 * STEP_SECONDS as f32;
+                m[vx * FUTURE_STEPS * 2 + 2 * i] = t;
+                m[vy * FUTURE_STEPS * 2 + 2 * i + 1] = t;
+            }
+        }
+        m
+    }
+
+    /// The base's offsets for one feature vector (what `matrix` computes).
+    pub fn offsets(self, features: &[f32]) -> Points {
+        match self.velocity_slots() {
+            None => [[0.0; 2]; FUTURE_STEPS],
+            Some((vx, vy)) => {
+                let (vx, vy) = (features[vx], features[vy]);
+                std::array::from_fn(|i| {
+                    let t = (i + 1) as f32 * STEP_SECONDS as f32;
+                    [vx * t, vy * t]
+                })
+            }
+        }
+    }
+
+    /// A ground truth as the anchors see it: minus the base's offsets.
+    pub fn deviation(self, trajectory: &MaskedTrajectory, features: &[f32]) -> MaskedTrajectory {
+        let o = self.offsets(features);
+        MaskedTrajectory {
+            points: std::array::from_fn(|i| [trajectory.points[i][0] - o[i][0], trajectory.points[i][1] - o[i][1]]),
+            valid: trajectory.valid,
+        }
+    }
+}
+
 /// The anchors of every predicted type; part of the model (its metadata).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -418,6 +495,9 @@ pub struct AnchorSet {
     pub vehicle: TypeAnchors,
     pub pedestrian: TypeAnchors,
     pub cyclist: TypeAnchors,
+    /// What the anchors are offsets from; absent in older models (origin).
+    #[serde(default)]
+    pub base: AnchorBase,
 }
 
 impl AnchorSet {
@@ -438,6 +518,7 @@ impl AnchorSet {
             vehicle: head(AgentType::Vehicle, vehicle)?,
             pedestrian: head(AgentType::Pedestrian, pedestrian)?,
             cyclist: head(AgentType::Cyclist, cyclist)?,
+            base: AnchorBase::Origin,
         })
     }
 
@@ -670,7 +751,7 @@ mod tests {
         let far = traj(|t| [(t + 1) as f32, 50.0]);
         let mid = traj(|t| [(t + 1) as f32 * 0.5, -20.0]);
         let head = TypeAnchors::new(vec![far, mid]).unwrap();
-        let set = AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head };
+        let set = AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head, base: AnchorBase::Origin };
         // A stationary agent is nearest to the zero padding, which must not win.
         let zero = [[0.0; 2]; FUTURE_STEPS];
         let j = set.nearest_anchor(AgentType::Vehicle, &zero, &[true; FUTURE_STEPS]).unwrap();
@@ -779,5 +860,52 @@ mod tests {
         assert_eq!(anchors_per_type(AgentType::Other), None);
         assert!(ANCHORS_PER_TYPE.iter().all(|&(_, k)| k <= K));
         assert_eq!(ANCHORS_PER_TYPE.map(|(t, _)| t), AgentType::PREDICTED);
+    }
+
+    #[test]
+    fn last_velocity_base_is_the_feature_velocity_times_time_and_its_matrix_agrees() {
+        let l = crate::features::FeatureLayout::current();
+        let mut f: Vec<f32> = (0..FEATURE_LEN).map(|i| (i as f32 * 0.71).sin()).collect();
+        f[l.velocity_x.end() - 1] = 8.0;
+        f[l.velocity_y.end() - 1] = -0.5;
+        let o = AnchorBase::LastVelocity.offsets(&f);
+        assert!((o[0][0] - 0.8).abs() < 1e-5 && (o[0][1] + 0.05).abs() < 1e-5, "{:?}", o[0]);
+        assert!((o[79][0] - 64.0).abs() < 1e-4 && (o[79][1] + 4.0).abs() < 1e-4, "{:?}", o[79]);
+        // features @ matrix is the same offsets (what the graph computes).
+        let m = AnchorBase::LastVelocity.matrix();
+        for i in 0..FUTURE_STEPS {
+            for axis in 0..2 {
+                let v: f32 = (0..FEATURE_LEN).map(|r| f[r] * m[r * FUTURE_STEPS * 2 + 2 * i + axis]).sum();
+                assert!((v - o[i][axis]).abs() < 1e-4, "step {i} axis {axis}: {v} vs {}", o[i][axis]);
+            }
+        }
+        // Only the two velocity entries feed the base.
+        f[l.velocity_x.end() - 2] = 100.0;
+        f[l.past_x.offset] = 100.0;
+        assert_eq!(AnchorBase::LastVelocity.offsets(&f), o);
+        assert!(AnchorBase::Origin.matrix().iter().all(|&v| v == 0.0));
+        assert_eq!(AnchorBase::Origin.offsets(&f), [[0.0; 2]; FUTURE_STEPS]);
+        let t = all_valid(traj(|i| [i as f32, 1.0]));
+        let d = AnchorBase::LastVelocity.deviation(&t, &f);
+        for i in 0..FUTURE_STEPS {
+            assert!((d.points[i][0] + o[i][0] - t.points[i][0]).abs() < 1e-4);
+            assert!((d.points[i][1] + o[i][1] - t.points[i][1]).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn an_anchor_set_without_a_base_reads_as_origin_and_an_unknown_base_is_refused() {
+        let (samples, _) = toy_set(10, 7);
+        let set = AnchorSet::fit(&samples, &samples[..4], &samples[..10], &KMeansConfig::default()).unwrap();
+        let mut json = serde_json::to_value(&set).unwrap();
+        assert_eq!(json["base"], "origin");
+        json.as_object_mut().unwrap().remove("base");
+        let back: AnchorSet = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back.base, AnchorBase::Origin);
+        json["base"] = "last_velocity".into();
+        let back: AnchorSet = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back.base, AnchorBase::LastVelocity);
+        json["base"] = "constant_acceleration".into();
+        assert!(serde_json::from_value::<AnchorSet>(json).is_err());
     }
 }

@@ -455,7 +455,7 @@ mod tests {
         let straight: Vec<[[f32; 2]; FUTURE_STEPS]> =
             (1..=3).map(|v| std::array::from_fn(|t| [v as f32 * 0.1 * (t + 1) as f32, 0.0])).collect();
         let head = TypeAnchors::new(straight).unwrap();
-        AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head }
+        AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head, base: Default::default() }
     }
 
     #[test]

@@ -32,7 +32,7 @@ fn anchors() -> AnchorSet {
         )
         .unwrap()
     };
-    AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30) }
+    AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30), base: Default::default() }
 }
 
 /// Logit of anchor k for type t: a fixed permutation, so the ranking is known.

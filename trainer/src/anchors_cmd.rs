@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use tiny_skia::{Color, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
-use air2::anchors::{ANCHORS_PER_TYPE, AnchorSet, KMeansConfig, MaskedTrajectory, TypeAnchors, drop_corrupt, kmeans};
+use air2::anchors::{ANCHORS_PER_TYPE, AnchorBase, AnchorSet, KMeansConfig, MaskedTrajectory, TypeAnchors, is_corrupt, kmeans};
 use air2::scene::AgentType;
 
 use crate::examples::Shard;
@@ -16,20 +16,30 @@ use crate::examples::Shard;
 /// Members per anchor, largest first, per type.
 pub type ClusterSizes = Vec<(AgentType, Vec<usize>)>;
 
-/// Fits the anchors; returns them and, per type, the cluster sizes.
-pub fn fit(shards: &[PathBuf], seed: u64) -> anyhow::Result<(AnchorSet, ClusterSizes)> {
+/// Fits the anchors as offsets from `base`; returns them and, per type, the
+/// cluster sizes.
+pub fn fit(shards: &[PathBuf], seed: u64, base: AnchorBase) -> anyhow::Result<(AnchorSet, ClusterSizes)> {
     let mut per_type: [Vec<MaskedTrajectory>; 3] = Default::default();
+    let mut dropped = [0usize; 3];
     for dir in shards {
         let shard = Shard::open(dir)?;
         for i in 0..shard.meta.rows {
-            per_type[shard.agent_type(i)].push(shard.trajectory(i));
+            // The corruption test reads the ground truth itself (its jumps),
+            // the clustering its deviation from the base.
+            let truth = shard.trajectory(i);
+            let t = shard.agent_type(i);
+            if is_corrupt(&truth) {
+                dropped[t] += 1;
+                continue;
+            }
+            per_type[t].push(base.deviation(&truth, &shard.features(i)));
         }
     }
     let mut heads = Vec::new();
     let mut sizes = Vec::new();
     for (t, (agent_type, k)) in ANCHORS_PER_TYPE.iter().enumerate() {
         let samples = &mut per_type[t];
-        let dropped = drop_corrupt(samples);
+        let dropped = dropped[t];
         let cfg = KMeansConfig { seed: seed.wrapping_add(agent_type.code() as u64), ..KMeansConfig::default() };
         let c = kmeans(samples, *k, &cfg).with_context(|| format!("{} anchors", agent_type.name()))?;
         tracing::info!(
@@ -46,7 +56,7 @@ pub fn fit(shards: &[PathBuf], seed: u64) -> anyhow::Result<(AnchorSet, ClusterS
     }
     let mut heads = heads.into_iter();
     let set =
-        AnchorSet { vehicle: heads.next().unwrap(), pedestrian: heads.next().unwrap(), cyclist: heads.next().unwrap() };
+        AnchorSet { vehicle: heads.next().unwrap(), pedestrian: heads.next().unwrap(), cyclist: heads.next().unwrap(), base };
     for t in AgentType::PREDICTED {
         if set.get(t).is_some_and(|h| h.count() == 0) {
             anyhow::bail!("no {} trajectories in the shards: cannot fit its anchors", t.name());

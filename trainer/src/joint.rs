@@ -321,7 +321,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
             let types = [s.agent_type(r), s.agent_type(r + 1)];
             let a: Vec<usize> = (0..2)
                 .filter_map(|k| {
-                    let t = s.trajectory(r + k);
+                    let t = anchors.base.deviation(&s.trajectory(r + k), &s.features(r + k));
                     anchors.nearest_anchor(AgentType::PREDICTED[types[k]], &t.points, &t.valid).ok()
                 })
                 .collect();
@@ -560,7 +560,7 @@ mod tests {
             )
             .unwrap()
         };
-        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30) }
+        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30), base: Default::default() }
     }
 
     fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], d: &Device) -> Tensor<D> {

@@ -108,6 +108,10 @@ enum Command {
         png: Option<PathBuf>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// What the anchors are offsets from: `last-velocity` (the agent's
+        /// constant-velocity extrapolation) or `origin` (the paper's).
+        #[arg(long, value_enum, default_value_t = BaseArg::LastVelocity)]
+        base: BaseArg,
     },
     /// Evaluate the baselines and the models of a folder on a TFRecord of
     /// scenarios (each one's objects_of_interest pair) through the serving
@@ -201,6 +205,12 @@ enum ExampleKind {
     InteractionRerasterized,
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BaseArg {
+    Origin,
+    LastVelocity,
+}
+
 #[derive(clap::Args)]
 struct SimulateArgs {
     /// How many scenarios.
@@ -281,8 +291,12 @@ fn main() -> anyhow::Result<()> {
             record_air::run(&record_air::RecordAirArgs { air2, air, version, out })
         }
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
-        Command::Anchors { shards, out, png, seed } => {
-            let (set, sizes) = anchors_cmd::fit(&shards, seed)?;
+        Command::Anchors { shards, out, png, seed, base } => {
+            let base = match base {
+                BaseArg::Origin => air2::anchors::AnchorBase::Origin,
+                BaseArg::LastVelocity => air2::anchors::AnchorBase::LastVelocity,
+            };
+            let (set, sizes) = anchors_cmd::fit(&shards, seed, base)?;
             std::fs::write(&out, serde_json::to_string(&set)?).with_context(|| format!("writing {}", out.display()))?;
             for (t, s) in &sizes {
                 println!("{}: {} anchors, cluster sizes {:?}", t.name(), s.len(), s);

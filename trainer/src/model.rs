@@ -15,7 +15,7 @@ use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::{relu, sigmoid, silu};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use air2::anchors::{AnchorSet, K};
+use air2::anchors::{AnchorBase, AnchorSet, K};
 use air2::contract::io;
 use air2::features::FEATURE_LEN;
 use air2::onnx::{Dim, GraphBuilder};
@@ -275,6 +275,10 @@ pub struct Constants {
     pub anchors: Vec<f32>,
     /// [3, K]: 0 for real anchors, `io::MASKED` for padded ones.
     pub mask: Vec<f32>,
+    /// [FEATURE_LEN, 80 * 2]: the anchor base as a linear map of the
+    /// features (`AnchorBase::matrix`); `None` for the origin, whose graph
+    /// has no such node (the graph of every model exported before the base).
+    pub base: Option<Vec<f32>>,
 }
 
 impl Constants {
@@ -286,7 +290,8 @@ impl Constants {
             anchors.extend(head.to_flat());
             mask.extend(head.slot_mask().map(|real| if real { 0.0 } else { io::MASKED }));
         }
-        Self { anchors, mask }
+        let base = (set.base != AnchorBase::Origin).then(|| set.base.matrix());
+        Self { anchors, mask, base }
     }
 
     /// The spline basis transposed: [8, 80], so that controls @ basis_t
@@ -373,7 +378,12 @@ impl AirNet {
             Tensor::<2>::from_data(TensorData::new(Constants::basis_t(), [NUM_CONTROL_POINTS, FUTURE_STEPS]), &device);
         let residual: Tensor<4> =
             controls.reshape([n * K * 2, NUM_CONTROL_POINTS]).matmul(basis).reshape([n, K, 2, FUTURE_STEPS]);
-        let trajectories = anchors + residual.swap_dims(2, 3);
+        let mut trajectories = anchors + residual.swap_dims(2, 3);
+        if let Some(base) = &c.base {
+            let base = Tensor::<2>::from_data(TensorData::new(base.clone(), [FEATURE_LEN, FUTURE_STEPS * 2]), &device);
+            let offsets: Tensor<4> = features.matmul(base).reshape([n, 1, FUTURE_STEPS, 2]).repeat_dim(1, K);
+            trajectories = trajectories + offsets;
+        }
         AirOutput { logits, trajectories, shared, pooled }
     }
 
@@ -432,7 +442,14 @@ impl AirNet {
         let per_axis = g.reshape(&controls, &[-1, K as i64, 2, NUM_CONTROL_POINTS as i64]);
         let residual = g.op("MatMul", &[&per_axis, &basis], vec![]);
         let residual = g.op("Transpose", &[&residual], vec![air2::onnx::attr_ints("perm", &[0, 1, 3, 2])]);
-        let trajectories = g.add(&anchors, &residual);
+        let mut trajectories = g.add(&anchors, &residual);
+        if let Some(base) = &c.base {
+            let base = g.constant("anchor_base", &[FEATURE_LEN as i64, (FUTURE_STEPS * 2) as i64], base);
+            let offsets = g.op("MatMul", &[features, &base], vec![]);
+            // [N, 1, 80, 2]: Add broadcasts it over the K modes.
+            let offsets = g.reshape(&offsets, &[-1, 1, FUTURE_STEPS as i64, 2]);
+            trajectories = g.add(&trajectories, &offsets);
+        }
         OnnxOutputs { logits, trajectories, shared, pooled }
     }
 }
@@ -496,7 +513,7 @@ mod tests {
             )
             .unwrap()
         };
-        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30) }
+        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30), base: Default::default() }
     }
 
     fn max_diff(a: &[f32], b: &[f32]) -> f32 {
@@ -506,19 +523,24 @@ mod tests {
 
     #[test]
     fn burn_and_onnx_runtime_agree_small() {
-        parity(BackboneKind::Small);
+        parity(BackboneKind::Small, AnchorBase::Origin);
     }
 
     #[test]
     fn burn_and_onnx_runtime_agree_efficient() {
-        parity(BackboneKind::Efficient);
+        parity(BackboneKind::Efficient, AnchorBase::Origin);
+    }
+
+    #[test]
+    fn burn_and_onnx_runtime_agree_with_a_constant_velocity_base() {
+        parity(BackboneKind::Small, AnchorBase::LastVelocity);
     }
 
     /// burn's forward pass and ONNX Runtime's on the exported graph agree,
     /// for a model trained a few steps, on random inputs and a real raster.
-    fn parity(kind: BackboneKind) {
+    fn parity(kind: BackboneKind, base: AnchorBase) {
         let (h, w) = (224, 448);
-        let anchors = anchor_set();
+        let anchors = AnchorSet { base, ..anchor_set() };
         let consts = Constants::new(&anchors);
         let ad = Device::flex().autodiff();
         let mut model = crate::train::init_model(&ad, 3, kind);
@@ -598,5 +620,44 @@ mod tests {
         // basis_t is BASIS transposed.
         let bt = Constants::basis_t();
         assert_eq!(bt[3 * FUTURE_STEPS + 17], BASIS[17][3]);
+        assert!(c.base.is_none(), "an origin base adds no node");
+    }
+
+    /// With zero controls each mode is its anchor plus the base's offsets,
+    /// the same offsets the library computes for the trainer's targets.
+    #[test]
+    fn a_velocity_base_shifts_every_mode_by_the_library_offsets() {
+        let anchors = AnchorSet { base: AnchorBase::LastVelocity, ..anchor_set() };
+        let c = Constants::new(&anchors);
+        let device = Device::flex();
+        let model = crate::train::init_model(&device, 3, BackboneKind::Small);
+        let features: Vec<f32> = (0..2 * FEATURE_LEN).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let onehot = vec![1.0f32, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let run = |c: &Constants| {
+            tensor_vec(
+                model
+                    .forward(
+                        Tensor::zeros([2, 3, 224, 448], &device),
+                        Tensor::from_data(TensorData::new(features.clone(), [2, FEATURE_LEN]), &device),
+                        Tensor::from_data(TensorData::new(onehot.clone(), [2, 3]), &device),
+                        c,
+                    )
+                    .trajectories,
+            )
+        };
+        let with = run(&c);
+        let without = run(&Constants::new(&anchor_set()));
+        for row in 0..2 {
+            let o = AnchorBase::LastVelocity.offsets(&features[row * FEATURE_LEN..(row + 1) * FEATURE_LEN]);
+            assert!(o[79][0].abs() > 1.0, "the test features move the agent");
+            for k in [0, 7, K - 1] {
+                for i in [0, 40, 79] {
+                    for a in 0..2 {
+                        let at = ((row * K + k) * FUTURE_STEPS + i) * 2 + a;
+                        assert!((with[at] - without[at] - o[i][a]).abs() < 1e-3, "row {row} mode {k} step {i}");
+                    }
+                }
+            }
+        }
     }
 }

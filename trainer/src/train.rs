@@ -227,7 +227,8 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     for (si, s) in shards.iter().enumerate() {
         for r in 0..s.meta.rows {
             let t = s.agent_type(r);
-            let traj = s.trajectory(r);
+            // Assigned in the anchors' own terms: minus the anchor base.
+            let traj = anchors.base.deviation(&s.trajectory(r), &s.features(r));
             if let Ok(anchor) = anchors.nearest_anchor(AgentType::PREDICTED[t], &traj.points, &traj.valid) {
                 by_type[t].push(Row { shard: si, row: r, anchor });
             }
