@@ -21,7 +21,7 @@ use air2::motion_metrics::{MetricsConfig, score};
 use air2::scene::Scene;
 use air2::service::server::{ModelSource, ModelSources, load_pipeline};
 
-use crate::eval::{Kind, eval_config, load_cases, models, run_method};
+use crate::eval::{Kind, eval_config, load_cases, models, run_method, settle};
 
 pub struct CalibrateArgs {
     pub models: PathBuf,
@@ -52,15 +52,16 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     let (air, joint_models) = models(&args.models)?;
     let base_source = &joint_models[0].0;
     let base = ModelMetadata::from_onnx(&base_source.bytes).with_context(|| base_source.name.clone())?;
-    let (cases, skipped) = load_cases(&args.scenarios)?;
-    tracing::info!(scenarios = cases.len(), skipped, model = %base_source.name, "calibrating");
-    let scenes: Vec<Scene> = cases.iter().map(|c| c.scene.clone()).collect();
+    let (cases, mut tally) = load_cases(&args.scenarios)?;
+    tracing::info!(scenarios = cases.len(), skipped = tally.skipped, model = %base_source.name, "calibrating");
     let cases = Arc::new(cases);
     let cfg = eval_config(args.concurrency, cases.len());
     let config = MetricsConfig::default();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
 
-    let mut trials = Vec::new();
+    // Every grid point first; then scored on the scenes all of them predicted.
+    let mut runs = Vec::new();
+    let mut decodings = Vec::new();
     for &temperature in &args.temperatures {
         for &collision_penalty in &args.penalties {
             let mut meta = base.clone();
@@ -76,20 +77,27 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
                 let pipeline = Arc::new(load_pipeline(&cfg, &sources)?);
                 run_method(&name, pipeline, cases.clone(), Kind::Joint, args.concurrency).await
             })?;
-            let report = score(&scenes, &predictions, &config).with_context(|| format!("scoring {name}"))?;
-            let a = &report.average_over_present_breakdowns;
-            tracing::info!(%name, map = report.map_averaged, overlap = a.overlap_rate, "scored");
-            trials.push((
-                meta.decoding,
-                Trial {
-                    temperature,
-                    collision_penalty,
-                    map: report.map_averaged,
-                    overlap_rate: a.overlap_rate,
-                    min_ade: a.min_ade,
-                },
-            ));
+            runs.push((name, predictions));
+            decodings.push(meta.decoding);
         }
+    }
+    let (keep, runs) = settle(&cases, runs, &mut tally)?;
+    let scenes: Vec<Scene> = cases.iter().zip(&keep).filter(|(_, k)| **k).map(|(c, _)| c.scene.clone()).collect();
+    let mut trials = Vec::new();
+    for ((name, predictions), decoding) in runs.iter().zip(decodings) {
+        let report = score(&scenes, predictions, &config).with_context(|| format!("scoring {name}"))?;
+        let a = &report.average_over_present_breakdowns;
+        tracing::info!(%name, map = report.map_averaged, overlap = a.overlap_rate, "scored");
+        trials.push((
+            decoding,
+            Trial {
+                temperature: decoding.temperature,
+                collision_penalty: decoding.collision_penalty,
+                map: report.map_averaged,
+                overlap_rate: a.overlap_rate,
+                min_ade: a.min_ade,
+            },
+        ));
     }
     let (best, best_trial) = trials
         .iter()
@@ -106,7 +114,8 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     let grid: Vec<&Trial> = trials.iter().map(|t| &t.1).collect();
     let fit = serde_json::json!({
         "scenarios": args.scenarios.display().to_string(),
-        "scenes": cases.len(),
+        "scenes": scenes.len(),
+        "scenes_skipped": tally.skipped,
         "objective": "mAP_averaged (official 2021 joint config)",
         "from_version": base.version,
         "grid": grid,
@@ -125,9 +134,9 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     std::fs::write(&args.out, bytes).with_context(|| format!("writing {}", args.out.display()))?;
 
     let mut md = format!(
-        "Validation: {} scenes of `{}`. Model: `{}` {} {}.\n\n| temperature | collision penalty | mAP | overlap rate | minADE (m) |\n| ---: | ---: | ---: | ---: | ---: |\n",
-        cases.len(),
+        "Validation: `{}`; {}\nModel: `{}` {} {}.\n\n| temperature | collision penalty | mAP | overlap rate | minADE (m) |\n| ---: | ---: | ---: | ---: | ---: |\n",
         args.scenarios.display(),
+        tally.markdown(),
         base_source.name,
         base.name,
         base.version

@@ -26,7 +26,7 @@ use air2::contract::{ModelKind, RasterMode};
 use air2::motion_metrics::{JointMode, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, score};
 use air2::proto::air2::v1 as api;
 use air2::runtime::SessionOptions;
-use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
+use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, SceneError, State};
 use air2::service::Config;
 use air2::service::codec::Encoded;
 use air2::service::pipeline::Pipeline;
@@ -41,6 +41,9 @@ const CV_VARIANTS: [(f64, f64, f64); MODES] =
 
 pub(crate) struct Case {
     pub id: String,
+    /// Where it was read: file and record index.
+    pub file: PathBuf,
+    pub index: usize,
     record: Vec<u8>,
     pub scene: Scene,
     pub pair: [usize; 2],
@@ -136,14 +139,16 @@ pub(crate) enum Kind {
     MarginalProduct,
 }
 
-/// Runs one method over every case, `concurrency` requests at a time.
+/// Runs one method over every case, `concurrency` requests at a time: one
+/// result per case, in case order (a case the pipeline refuses is an error
+/// of that case only; see [`settle`]).
 pub(crate) async fn run_method(
     name: &str,
     pipeline: Arc<Pipeline>,
     cases: Arc<Vec<Case>>,
     kind: Kind,
     concurrency: usize,
-) -> anyhow::Result<Predictions> {
+) -> anyhow::Result<Vec<anyhow::Result<ScenarioPrediction>>> {
     let bar = crate::train::progress(cases.len() as u64, "scenarios");
     bar.set_message(name.to_string());
     let sem = Arc::new(tokio::sync::Semaphore::new(concurrency));
@@ -160,12 +165,48 @@ pub(crate) async fn run_method(
             r
         }));
     }
-    let mut scenarios = Vec::with_capacity(tasks.len());
+    let mut results = Vec::with_capacity(tasks.len());
     for t in tasks {
-        scenarios.push(t.await.context("an evaluation task failed")??);
+        results.push(t.await.context("an evaluation task failed")?);
     }
     bar.finish_and_clear();
-    Ok(Predictions { scenarios })
+    Ok(results)
+}
+
+/// A method's (or grid point's) name and its predictions.
+pub(crate) type NamedPredictions = (String, Predictions);
+
+/// Keeps the cases every run predicted: a case that any run failed on is
+/// skipped (counted in `tally`, with the first error) and dropped from all
+/// runs, so that every method is scored on the same scenes. Returns which
+/// cases were kept and each run's predictions of them.
+pub(crate) fn settle(
+    cases: &[Case],
+    runs: Vec<(String, Vec<anyhow::Result<ScenarioPrediction>>)>,
+    tally: &mut SceneTally,
+) -> anyhow::Result<(Vec<bool>, Vec<NamedPredictions>)> {
+    let mut keep = vec![true; cases.len()];
+    for (name, results) in &runs {
+        for (i, r) in results.iter().enumerate() {
+            if let (Err(e), true) = (r, keep[i]) {
+                keep[i] = false;
+                tally.unuse(&cases[i].scene);
+                tally.skip(&cases[i].file, cases[i].index, &cases[i].id, format!("{name}: {e:#}"));
+            }
+        }
+    }
+    if !keep.iter().any(|&k| k) {
+        bail!("no scenario could be predicted by every method ({})", tally.line());
+    }
+    let runs = runs
+        .into_iter()
+        .map(|(name, results)| {
+            let scenarios =
+                results.into_iter().zip(&keep).filter(|(_, k)| **k).map(|(r, _)| r.expect("kept")).collect();
+            (name, Predictions { scenarios })
+        })
+        .collect();
+    Ok((keep, runs))
 }
 
 /// The AIR model and the AIR² models of `dir`, by file name.
@@ -217,27 +258,180 @@ pub struct EvalArgs {
     pub concurrency: usize,
 }
 
-/// Every scenario of `path` with a predictable `objects_of_interest` pair,
-/// and how many had none.
-pub(crate) fn load_cases(path: &Path) -> anyhow::Result<(Vec<Case>, usize)> {
-    let mut cases = Vec::new();
-    let mut skipped = 0usize;
+/// A scene a command could not use, and why.
+#[derive(Clone, Debug, serde::Serialize)]
+pub(crate) struct SkippedScene {
+    pub file: String,
+    /// Index of the record in the file.
+    pub record: usize,
+    /// Empty where the record does not decode far enough to say.
+    pub scenario_id: String,
+    pub reason: String,
+}
+
+/// What a command did with the scenes of its input: how many it used, which
+/// it skipped and why (each one also logged as a warning: never a silent
+/// drop), and how many physically impossible states of agents it does not
+/// predict the used scenes held, which it read as invalid
+/// (`Scene::implausible`; a predicted agent with one in its history is not
+/// predicted, so its scene or example is skipped instead).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub(crate) struct SceneTally {
+    pub used: usize,
+    pub skipped: usize,
+    pub implausible_states_ignored: usize,
+    pub skipped_scenes: Vec<SkippedScene>,
+}
+
+impl SceneTally {
+    pub fn use_scene(&mut self, scene: &Scene) {
+        self.used += 1;
+        self.implausible_states_ignored += scene.implausible_count();
+    }
+
+    /// Takes back a `use_scene` (the scene is skipped after all).
+    pub fn unuse(&mut self, scene: &Scene) {
+        self.used -= 1;
+        self.implausible_states_ignored -= scene.implausible_count();
+    }
+
+    pub fn skip(&mut self, file: &Path, record: usize, scenario_id: &str, reason: impl std::fmt::Display) {
+        let reason = reason.to_string();
+        tracing::warn!(file = %file.display(), record, scenario = %scenario_id, %reason, "scene skipped");
+        self.skipped += 1;
+        self.skipped_scenes.push(SkippedScene {
+            file: file.display().to_string(),
+            record,
+            scenario_id: scenario_id.to_string(),
+            reason,
+        });
+    }
+
+    pub fn merge(&mut self, other: SceneTally) {
+        self.used += other.used;
+        self.skipped += other.skipped;
+        self.implausible_states_ignored += other.implausible_states_ignored;
+        self.skipped_scenes.extend(other.skipped_scenes);
+    }
+
+    /// The one line every command prints.
+    pub fn line(&self) -> String {
+        format!(
+            "scenes: {} used, {} skipped, {} implausible states ignored",
+            self.used, self.skipped, self.implausible_states_ignored
+        )
+    }
+
+    /// The line, then one bullet per skipped scene (for markdown outputs).
+    pub fn markdown(&self) -> String {
+        let mut md = format!(
+            "{}.
+",
+            self.line()
+        );
+        if !self.skipped_scenes.is_empty() {
+            md.push('\n');
+        }
+        for s in &self.skipped_scenes {
+            let id = if s.scenario_id.is_empty() { "?" } else { &s.scenario_id };
+            md += &format!("- skipped `{id}` (record {} of `{}`): {}\n", s.record, s.file, s.reason.replace('\n', " "));
+        }
+        md
+    }
+}
+
+/// Every record of `path` converted into a scene (`Scene::from_womd_bytes`,
+/// as the server converts a request) and handed to `f` with its index and
+/// bytes. A record that is not a valid scene is skipped into `tally`; a file
+/// that cannot be read as TFRecord (framing, checksums) is an error.
+pub(crate) fn read_scenes(
+    path: &Path,
+    tally: &mut SceneTally,
+    mut f: impl FnMut(&mut SceneTally, usize, Vec<u8>, Scene) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     for (i, rec) in air2::tfrecord::RecordReader::open(path)?.enumerate() {
-        let record = rec?;
-        let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")
-            .with_context(|| format!("{} record {i}", path.display()))?;
-        match scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest") {
-            Ok(pair) => cases.push(Case { id: scene.scenario_id.clone(), record, scene, pair }),
+        let record = rec.with_context(|| format!("reading {}", path.display()))?;
+        match Scene::from_womd_bytes(&record, &Limits::default(), "scenario") {
+            Ok(scene) => f(tally, i, record, scene)?,
             Err(e) => {
-                skipped += 1;
-                tracing::warn!(record = i, error = %e, "skipped: no predictable pair");
+                use prost::Message;
+                let id = air2::proto::waymo::Scenario::decode(&record[..])
+                    .ok()
+                    .and_then(|s| s.scenario_id)
+                    .unwrap_or_default();
+                tally.skip(path, i, &id, format!("not a valid scene: {e}"));
             }
         }
     }
-    if cases.is_empty() {
-        bail!("{}: no scenario with a predictable objects_of_interest pair", path.display());
+    Ok(())
+}
+
+/// The pair every command predicts, scores or describes: the scene's
+/// `objects_of_interest`, or where it names none, the first two of its
+/// `tracks_to_predict`; resolved by `Scene::resolve_pair`, the server's
+/// rule (two distinct predictable agents, valid now, no physically
+/// impossible state in their history).
+pub(crate) fn resolve_eval_pair(scene: &Scene) -> Result<[usize; 2], SceneError> {
+    if !scene.objects_of_interest.is_empty() {
+        return scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest");
     }
-    Ok((cases, skipped))
+    if scene.tracks_to_predict.len() < 2 {
+        return Err(SceneError::invalid(
+            "objects_of_interest",
+            format!("is empty, and tracks_to_predict names {} agent(s): no pair", scene.tracks_to_predict.len()),
+        ));
+    }
+    scene.resolve_pair(&scene.tracks_to_predict[..2], "tracks_to_predict")
+}
+
+/// Why the official metrics could not score a prediction of this pair, if
+/// they could not (the checks `motion_metrics::score` makes of the scene).
+fn unscoreable(scene: &Scene, pair: [usize; 2], config: &MetricsConfig) -> Option<String> {
+    if scene.current_index != config.track_history_samples {
+        return Some(format!(
+            "the current step is {}, the metrics expect {}",
+            scene.current_index, config.track_history_samples
+        ));
+    }
+    pair.iter()
+        .map(|&a| &scene.agents[a])
+        .find(|a| a.states.len() != config.track_len())
+        .map(|a| format!("agent {} has {} states, the metrics expect {}", a.id, a.states.len(), config.track_len()))
+}
+
+/// Every scenario of `path` whose pair (`resolve_eval_pair`) can be
+/// predicted and scored; the others are skipped into the tally. Fails only
+/// on an unreadable file or when no scenario is left.
+pub(crate) fn load_cases(path: &Path) -> anyhow::Result<(Vec<Case>, SceneTally)> {
+    let mut cases: Vec<Case> = Vec::new();
+    let mut tally = SceneTally::default();
+    let config = MetricsConfig::default();
+    let mut ids = std::collections::HashMap::new();
+    read_scenes(path, &mut tally, |tally, i, record, scene| {
+        let pair = match resolve_eval_pair(&scene) {
+            Ok(pair) => pair,
+            Err(e) => {
+                tally.skip(path, i, &scene.scenario_id, format!("no predictable pair: {e}"));
+                return Ok(());
+            }
+        };
+        if let Some(why) = unscoreable(&scene, pair, &config) {
+            tally.skip(path, i, &scene.scenario_id, format!("not scoreable: {why}"));
+            return Ok(());
+        }
+        if let Some(first) = ids.insert(scene.scenario_id.clone(), i) {
+            ids.insert(scene.scenario_id.clone(), first);
+            tally.skip(path, i, &scene.scenario_id, format!("the scenario id of record {first} again"));
+            return Ok(());
+        }
+        tally.use_scene(&scene);
+        cases.push(Case { id: scene.scenario_id.clone(), file: path.to_path_buf(), index: i, record, scene, pair });
+        Ok(())
+    })?;
+    if cases.is_empty() {
+        bail!("{}: no scenario with a predictable, scoreable pair ({})", path.display(), tally.line());
+    }
+    Ok((cases, tally))
 }
 
 /// A server config that queues every scene at once and sheds none.
@@ -252,9 +446,8 @@ pub(crate) fn eval_config(concurrency: usize, scenes: usize) -> Config {
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let (air, joint_models) = models(&args.models)?;
-    let (cases, skipped) = load_cases(&args.scenarios)?;
-    tracing::info!(scenarios = cases.len(), skipped, "evaluating");
-    let scenes: Vec<Scene> = cases.iter().map(|c| c.scene.clone()).collect();
+    let (cases, mut tally) = load_cases(&args.scenarios)?;
+    tracing::info!(scenarios = cases.len(), skipped = tally.skipped, "evaluating");
     let cases = Arc::new(cases);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
 
@@ -274,8 +467,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
 
     let cfg = eval_config(args.concurrency, cases.len());
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    let mut all: Vec<(String, Predictions)> =
-        vec![("const_velocity".into(), Predictions { scenarios: cases.iter().map(const_velocity).collect() })];
+    let mut runs: Vec<(String, Vec<anyhow::Result<ScenarioPrediction>>)> =
+        vec![("const_velocity".into(), cases.iter().map(|c| Ok(const_velocity(c))).collect())];
     runtime.block_on(async {
         for (i, (name, air2_models)) in methods.iter().enumerate() {
             let sources = ModelSources { air: air.clone(), air2: air2_models.clone() };
@@ -289,13 +482,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
                     args.concurrency,
                 )
                 .await?;
-                all.push(("marginal_product".into(), p));
+                runs.push(("marginal_product".into(), p));
             }
             let p = run_method(name, pipeline, cases.clone(), Kind::Joint, args.concurrency).await?;
-            all.push((name.clone(), p));
+            runs.push((name.clone(), p));
         }
         anyhow::Ok(())
     })?;
+    let (keep, all) = settle(&cases, runs, &mut tally)?;
+    let scenes: Vec<Scene> = cases.iter().zip(&keep).filter(|(_, k)| **k).map(|(c, _)| c.scene.clone()).collect();
 
     let config = MetricsConfig::default();
     let mut reports = BTreeMap::new();
@@ -309,14 +504,15 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         reports.insert(name.clone(), report);
         order.push(name.clone());
     }
-    let metrics: BTreeMap<&String, serde_json::Value> =
-        reports.iter().map(|(k, v)| (k, serde_json::from_str(&v.to_json()).expect("valid JSON"))).collect();
+    let mut metrics: BTreeMap<String, serde_json::Value> =
+        reports.iter().map(|(k, v)| (k.clone(), serde_json::from_str(&v.to_json()).expect("valid JSON"))).collect();
+    // Beside the methods (a key no method has): what was used and skipped.
+    metrics.insert("scenes".into(), serde_json::to_value(&tally)?);
     std::fs::write(args.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
     let md = format!(
-        "Scenarios: {} of `{}` ({} skipped without a predictable pair). Models: `{}`.\n\n{}",
-        cases.len(),
+        "Scenarios: `{}`; {}\nModels: `{}`.\n\n{}",
         args.scenarios.display(),
-        skipped,
+        tally.markdown(),
         args.models.display(),
         table(&reports, &order)
     );

@@ -22,8 +22,9 @@ use air2::frame::{future_in_agent_frame, pair_kind};
 use air2::inference::AirModel;
 use air2::raster::{RasterConfig, Rasterizer};
 use air2::runtime::SessionOptions;
-use air2::scene::{AgentType, FUTURE_STEPS, Limits, Scene};
-use air2::tfrecord::RecordReader;
+use air2::scene::{AgentType, FUTURE_STEPS, Scene};
+
+use crate::eval::{SceneTally, read_scenes};
 
 /// Which examples a shard holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -118,43 +119,62 @@ fn example(r: &Rasterizer, scene: &Scene, agent: usize, drawing: PartnerDrawing)
     Ok(Some(Example { image: bytes, features, agent_type, future, valid, partner_type, pair_kind: kind }))
 }
 
-/// Examples of one scene, and how many trajectories (pairs, for interaction
-/// shards) were dropped as corrupt: a corrupt future, or a physically
-/// impossible state in the history (see `air2::scene`). Re-rasterized pairs
-/// need the AIR model.
+/// The examples of one scene.
+pub struct SceneExamples {
+    pub examples: Vec<Example>,
+    /// Trajectories (pairs, for interaction shards) dropped as corrupt: a
+    /// corrupt future, or a physically impossible state in the history (see
+    /// `air2::scene`).
+    pub dropped: usize,
+    /// Why each agent (or the pair) that gave no example gave none.
+    pub reasons: Vec<String>,
+}
+
+/// Examples of one scene. Re-rasterized pairs need the AIR model.
 pub fn scene_examples(
     r: &Rasterizer,
     scene: &Scene,
     kind: ShardKind,
     air: Option<&mut AirModel>,
-) -> anyhow::Result<(Vec<Example>, usize)> {
+) -> anyhow::Result<SceneExamples> {
     let corrupt = |a: usize| {
         let (points, valid) = future_in_agent_frame(scene, a);
         is_corrupt(&MaskedTrajectory { points, valid })
     };
-    let mut out = Vec::new();
-    let mut dropped = 0;
+    let mut out = SceneExamples { examples: Vec::new(), dropped: 0, reasons: Vec::new() };
     match kind {
         ShardKind::Marginal => {
+            if scene.tracks_to_predict.is_empty() {
+                out.reasons.push("no tracks_to_predict".into());
+            }
             for &id in &scene.tracks_to_predict {
-                let Some(a) = scene.agent_index(id) else { continue };
+                let Some(a) = scene.agent_index(id) else {
+                    out.reasons.push(format!("agent {id}: not in the scene"));
+                    continue;
+                };
                 // The server refuses to predict an agent with a perception
                 // glitch in its history, so no example is drawn from one.
                 // Checked first: a glitch now also makes the state invalid.
                 if let Some(g) = scene.implausible_in_history(a) {
                     tracing::warn!(scenario = %scene.scenario_id, agent = id, field = %g.field, reason = %g.reason,
                         "dropped: physically impossible state in the history");
-                    dropped += 1;
+                    out.dropped += 1;
+                    out.reasons.push(format!("agent {id}: physically impossible state in the history: {}", g.reason));
                     continue;
                 }
                 if !scene.current_state(a).valid {
+                    out.reasons.push(format!("agent {id}: no valid state at the current time"));
                     continue;
                 }
                 if corrupt(a) {
-                    dropped += 1;
+                    out.dropped += 1;
+                    out.reasons.push(format!("agent {id}: corrupt future (a jump between valid steps)"));
                     continue;
                 }
-                out.extend(example(r, scene, a, PartnerDrawing::None)?);
+                match example(r, scene, a, PartnerDrawing::None)? {
+                    Some(e) => out.examples.push(e),
+                    None => out.reasons.push(format!("agent {id}: not of a predicted type, or no valid future step")),
+                }
             }
         }
         ShardKind::InteractionGreen | ShardKind::InteractionRerasterized => {
@@ -170,11 +190,15 @@ pub fn scene_examples(
                         tracing::warn!(scenario = %scene.scenario_id, error = %e,
                             "dropped: physically impossible state in the pair's history");
                     }
-                    return Ok((out, usize::from(glitch)));
+                    out.dropped = usize::from(glitch);
+                    out.reasons.push(format!("no predictable pair: {e}"));
+                    return Ok(out);
                 }
             };
             if corrupt(a) || corrupt(b) {
-                return Ok((out, 1));
+                out.dropped = 1;
+                out.reasons.push("the pair has a corrupt future (a jump between valid steps)".into());
+                return Ok(out);
             }
             let pair = if kind == ShardKind::InteractionGreen {
                 (example(r, scene, a, PartnerDrawing::Green(b))?, example(r, scene, b, PartnerDrawing::Green(a))?)
@@ -186,13 +210,13 @@ pub fn scene_examples(
                     example(r, scene, b, PartnerDrawing::Overlay(a, &p[0].trajectories[0]))?,
                 )
             };
-            if let (Some(ea), Some(eb)) = pair {
-                out.push(ea);
-                out.push(eb);
+            match pair {
+                (Some(ea), Some(eb)) => out.examples.extend([ea, eb]),
+                _ => out.reasons.push("an agent of the pair has no valid future step".into()),
             }
         }
     }
-    Ok((out, dropped))
+    Ok(out)
 }
 
 /// The arrays of a shard, by file name and bytes per row.
@@ -209,7 +233,10 @@ pub fn columns(raster: &RasterConfig) -> [(&'static str, usize); 7] {
 }
 
 /// Reads `inputs` (in parallel over files; order fixed by file order) and
-/// writes one shard folder. `air` (an exported AIR model's bytes) draws the
+/// writes one shard folder; returns its metadata and what was done with the
+/// scenes (also written into `meta.json` under `scenes`). A scene that gives
+/// no example (not a valid scene, no usable agent or pair, an error drawing
+/// it) is skipped with a warning naming it and counted. `air` (an exported AIR model's bytes) draws the
 /// partners of re-rasterized pairs, through ONNX Runtime as the server does;
 /// its raster config is then the shard's.
 pub fn write_shard(
@@ -218,7 +245,7 @@ pub fn write_shard(
     kind: ShardKind,
     raster: RasterConfig,
     air: Option<&[u8]>,
-) -> anyhow::Result<ShardMeta> {
+) -> anyhow::Result<(ShardMeta, SceneTally)> {
     use rayon::prelude::*;
     let opts = SessionOptions { intra_threads: 1, spinning: false };
     let (raster, air_model, air_sha256) = match air {
@@ -251,8 +278,9 @@ pub fn write_shard(
     // Files in chunks of 2 x cores: parallel reading and drawing, sequential
     // writing in file order, bounded memory.
     let chunk = 2 * rayon::current_num_threads();
+    let mut tally = SceneTally::default();
     for group in inputs.chunks(chunk) {
-        let results: Vec<anyhow::Result<(Vec<Example>, usize)>> = group
+        let results: Vec<anyhow::Result<(Vec<Example>, usize, SceneTally)>> = group
             .par_iter()
             .map(|path| {
                 // One session per file: sessions are not shared across threads.
@@ -262,19 +290,33 @@ pub fn write_shard(
                 };
                 let mut all = Vec::new();
                 let mut dropped = 0;
-                for (i, record) in RecordReader::open(path)?.enumerate() {
-                    let record = record?;
-                    let scene = Scene::from_womd_bytes(&record, &Limits::default(), "scenario")
-                        .with_context(|| format!("{} record {i}", path.display()))?;
-                    let (ex, d) = scene_examples(&r, &scene, kind, model.as_mut())?;
-                    all.extend(ex);
-                    dropped += d;
-                }
-                Ok((all, dropped))
+                let mut tally = SceneTally::default();
+                read_scenes(path, &mut tally, |tally, i, _, scene| {
+                    match scene_examples(&r, &scene, kind, model.as_mut()) {
+                        Ok(se) => {
+                            dropped += se.dropped;
+                            if se.examples.is_empty() {
+                                tally.skip(
+                                    path,
+                                    i,
+                                    &scene.scenario_id,
+                                    format!("no example: {}", se.reasons.join("; ")),
+                                );
+                            } else {
+                                tally.use_scene(&scene);
+                                all.extend(se.examples);
+                            }
+                        }
+                        Err(e) => tally.skip(path, i, &scene.scenario_id, format!("{e:#}")),
+                    }
+                    Ok(())
+                })?;
+                Ok((all, dropped, tally))
             })
             .collect();
         for res in results {
-            let (examples, dropped) = res?;
+            let (examples, dropped, file_tally) = res?;
+            tally.merge(file_tally);
             meta.dropped_corrupt += dropped;
             for e in examples {
                 files[0].write_all(&e.image)?;
@@ -295,8 +337,11 @@ pub fn write_shard(
         f.flush()?;
     }
     bar.finish_and_clear();
-    std::fs::write(out.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
-    Ok(meta)
+    // `ShardMeta` and what was used and skipped (which readers ignore).
+    let mut json = serde_json::to_value(&meta)?;
+    json["scenes"] = serde_json::to_value(&tally)?;
+    std::fs::write(out.join("meta.json"), serde_json::to_string_pretty(&json)?)?;
+    Ok((meta, tally))
 }
 
 /// A shard opened for reading, its arrays memory-mapped.
@@ -380,6 +425,7 @@ impl Shard {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use air2::scene::Limits;
 
     /// A perception glitch in the history of an agent to predict drops its
     /// examples, as the server refuses to predict it; one on another track
@@ -394,8 +440,9 @@ mod tests {
                 s.tracks[t].states[6].velocity_x = Some(108.0);
             }
             let scene = Scene::from_womd(&s, &Limits::default(), "s").unwrap();
-            let (examples, dropped) = scene_examples(&r, &scene, kind, None).unwrap();
-            (examples.len(), dropped)
+            let se = scene_examples(&r, &scene, kind, None).unwrap();
+            assert_eq!(se.reasons.is_empty(), se.dropped == 0, "{kind:?}: a reason per drop: {:?}", se.reasons);
+            (se.examples.len(), se.dropped)
         };
         // Tracks 0 and 1 are the pair and the tracks to predict.
         for kind in [ShardKind::Marginal, ShardKind::InteractionGreen] {

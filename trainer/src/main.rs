@@ -14,6 +14,7 @@ mod record_air;
 mod score;
 mod sensitivity;
 mod simulate;
+mod stats;
 mod train;
 
 use std::collections::BTreeMap;
@@ -24,7 +25,6 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use air2::scene::{Limits, Scene};
-use air2::tfrecord::RecordReader;
 
 #[derive(Parser)]
 #[command(name = "air2-train", version, about = "Offline tools for the air2 models")]
@@ -47,7 +47,8 @@ struct ModelsOnScenes {
 #[derive(Subcommand)]
 enum Command {
     /// Print one JSON line per scenario of a TFRecord file: its id, counts,
-    /// pair and tracks to predict; fails on the first invalid scenario.
+    /// pair and tracks to predict, or why it is not a valid scene; then a
+    /// line with the scenes used and skipped.
     Inspect {
         #[arg(long)]
         scenarios: PathBuf,
@@ -182,6 +183,18 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Describe the predicted pairs of scenario files side by side (speed,
+    /// acceleration, yaw rate, manoeuvres, 8 s displacement, agents and map
+    /// points per scene and in the view, agents off the drawn map, the
+    /// dependence of the pair's outcomes): a markdown table on stdout.
+    Stats {
+        /// TFRecord files of WOMD `Scenario`s (repeat the flag, one column each).
+        #[arg(long, num_args = 1.., required = true)]
+        scenarios: Vec<PathBuf>,
+        /// Also write the numbers as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Score joint predictions with the official WOMD interaction metrics
     /// (minADE, minFDE, miss rate, overlap rate, mAP per type and horizon);
     /// prints the metrics JSON.
@@ -241,7 +254,7 @@ fn main() -> anyhow::Result<()> {
         )
         .init();
     match Cli::parse().command {
-        Command::Inspect { scenarios } => inspect(&scenarios),
+        Command::Inspect { scenarios } => stats::inspect(&scenarios),
         Command::Simulate(args) => simulate(&args),
         Command::TrainAir { config, resume } => {
             let cfg: train::TrainConfig = toml::from_str(
@@ -290,6 +303,7 @@ fn main() -> anyhow::Result<()> {
         Command::RecordAir { air2, air, version, out } => {
             record_air::run(&record_air::RecordAirArgs { air2, air, version, out })
         }
+        Command::Stats { scenarios, json } => stats::run(&scenarios, json.as_deref()),
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
         Command::Anchors { shards, out, png, seed, base } => {
             let base = match base {
@@ -320,8 +334,9 @@ fn main() -> anyhow::Result<()> {
                 None => None,
             };
             let started = Instant::now();
-            let meta =
+            let (meta, tally) =
                 examples::write_shard(&scenarios, &out, kind, air2::raster::RasterConfig::default(), air.as_deref())?;
+            println!("{}", tally.line());
             tracing::info!(
                 rows = meta.rows,
                 vehicle = meta.rows_per_type[0],
@@ -337,28 +352,6 @@ fn main() -> anyhow::Result<()> {
     }
 }
 
-fn inspect(path: &PathBuf) -> anyhow::Result<()> {
-    let limits = Limits::default();
-    for (i, record) in RecordReader::open(path)?.enumerate() {
-        let record = record?;
-        let scene = Scene::from_womd_bytes(&record, &limits, "scenario").with_context(|| format!("record {i}"))?;
-        let points: usize = scene.map_features.iter().map(|f| f.points.len()).sum();
-        let line = serde_json::json!({
-            "index": i,
-            "scenario_id": scene.scenario_id,
-            "agents": scene.agents.len(),
-            "valid_now": (0..scene.agents.len()).filter(|&a| scene.current_state(a).valid).count(),
-            "map_features": scene.map_features.len(),
-            "map_points": points,
-            "signals_now": scene.signals.len(),
-            "objects_of_interest": scene.objects_of_interest,
-            "tracks_to_predict": scene.tracks_to_predict,
-        });
-        println!("{line}");
-    }
-    Ok(())
-}
-
 fn simulate(args: &SimulateArgs) -> anyhow::Result<()> {
     let mut writer =
         air2::tfrecord::RecordWriter::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -371,8 +364,10 @@ fn simulate(args: &SimulateArgs) -> anyhow::Result<()> {
     let bar = train::progress(args.scenarios, "scenarios");
     let started = Instant::now();
     let mut summaries = Vec::with_capacity(args.scenarios as usize);
+    let mut tally = eval::SceneTally::default();
     for i in 0..args.scenarios {
         let (scenario, summary) = simulate::generate(args.seed, i);
+        stats::check_generated(&args.out, i as usize, &scenario, &mut tally);
         writer.write_scenario(&scenario)?;
         if let Some(dir) = &args.png
             && !summaries.iter().any(|s: &simulate::Summary| s.template == summary.template)
@@ -402,8 +397,13 @@ fn simulate(args: &SimulateArgs) -> anyhow::Result<()> {
         out = %args.out.display(),
         "simulated"
     );
+    // What a reader (eval, stats) will use of what was written.
     if args.stats {
-        println!("{}", serde_json::to_string_pretty(&stats(&summaries))?);
+        let mut out = stats(&summaries);
+        out["scenes"] = serde_json::to_value(&tally)?;
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{} (of {} written)", tally.line(), args.scenarios);
     }
     Ok(())
 }

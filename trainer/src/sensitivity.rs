@@ -221,53 +221,71 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
     meta.decoding = Decoding::default();
     let bytes = meta.write_into_onnx(&joint_models[0].0.bytes)?;
     let mut model = JointModel::load(&bytes, Some(AirModel::load(&air.bytes, &opts)?), &opts)?;
-    let (cases, skipped) = load_cases(&args.scenarios)?;
-    tracing::info!(scenarios = cases.len(), skipped, "sensitivity");
+    let (cases, mut tally) = load_cases(&args.scenarios)?;
+    tracing::info!(scenarios = cases.len(), skipped = tally.skipped, "sensitivity");
     let bar = crate::train::progress(cases.len() as u64, "scenarios");
     let mut grids = Vec::new();
     let mut scenes = Vec::new();
     for c in &cases {
-        let s = &c.scene;
-        let counts = c.pair.map(|a| meta.anchors.get(s.agents[a].agent_type).map_or(0, |h| h.count()));
-        let full = model.predict(s, c.pair, counts[0] * counts[1]).with_context(|| format!("scenario {}", c.id))?;
-        let mut trajectories = [vec![Vec::new(); counts[0]], vec![Vec::new(); counts[1]]];
-        for m in &full.modes {
+        // A scene the model cannot predict is skipped and counted.
+        let mut grid = || -> anyhow::Result<Grid> {
+            let s = &c.scene;
+            let counts = c.pair.map(|a| meta.anchors.get(s.agents[a].agent_type).map_or(0, |h| h.count()));
+            let full = model.predict(s, c.pair, counts[0] * counts[1]).with_context(|| format!("scenario {}", c.id))?;
+            let mut trajectories = [vec![Vec::new(); counts[0]], vec![Vec::new(); counts[1]]];
+            for m in &full.modes {
+                for k in 0..2 {
+                    trajectories[k][m.anchors[k]] = m.trajectories[k].clone();
+                }
+            }
+            let mut star = [0; 2];
+            let mut truth = [Vec::new(), Vec::new()];
+            let mut valid = [Vec::new(), Vec::new()];
+            let (mut anchor_sum, mut anchor_n) = (0.0, 0usize);
             for k in 0..2 {
-                trajectories[k][m.anchors[k]] = m.trajectories[k].clone();
+                let a = c.pair[k];
+                let (points, mask) = future_in_agent_frame(s, a);
+                // Anchors are offsets from their base (constant velocity for
+                // newer models): compare them with the truth minus the base.
+                let features = air2::features::agent_features(s, a)?;
+                let truth = air2::anchors::MaskedTrajectory { points, valid: mask };
+                let points = meta.anchors.base.deviation(&truth, features.as_slice()).points;
+                star[k] = meta.anchors.nearest_anchor(s.agents[a].agent_type, &points, &mask)?;
+                let head = meta.anchors.get(s.agents[a].agent_type).context("a predicted type has anchors")?;
+                let anchor = &head.real()[star[k]];
+                for t in (0..FUTURE_STEPS).filter(|&t| mask[t]) {
+                    anchor_sum += f64::from((anchor[t][0] - points[t][0]).hypot(anchor[t][1] - points[t][1]));
+                    anchor_n += 1;
+                }
+                let future = s.future(a);
+                truth[k] = (0..FUTURE_STEPS).map(|t| future.get(t).map_or([0.0; 2], |st| [st.x, st.y])).collect();
+                valid[k] = (0..FUTURE_STEPS).map(|t| future.get(t).is_some_and(|st| st.valid)).collect();
+            }
+            Ok(Grid {
+                id: c.id.clone(),
+                object_ids: c.pair.map(|a| s.agents[a].id).to_vec(),
+                cells: full.modes.iter().map(|m| (f64::from(m.confidence), m.anchors[0], m.anchors[1])).collect(),
+                trajectories,
+                truth,
+                valid,
+                star,
+                anchor_ade: anchor_sum / anchor_n.max(1) as f64,
+                frames: c.pair.map(|a| AgentFrame::new(&s.current_state(a))),
+            })
+        };
+        match grid() {
+            Ok(g) => {
+                grids.push(g);
+                scenes.push(c.scene.clone());
+            }
+            Err(e) => {
+                tally.unuse(&c.scene);
+                tally.skip(&c.file, c.index, &c.id, format!("{e:#}"));
             }
         }
-        let mut star = [0; 2];
-        let mut truth = [Vec::new(), Vec::new()];
-        let mut valid = [Vec::new(), Vec::new()];
-        let (mut anchor_sum, mut anchor_n) = (0.0, 0usize);
-        for k in 0..2 {
-            let a = c.pair[k];
-            let (points, mask) = future_in_agent_frame(s, a);
-            star[k] = meta.anchors.nearest_anchor(s.agents[a].agent_type, &points, &mask)?;
-            let head = meta.anchors.get(s.agents[a].agent_type).context("a predicted type has anchors")?;
-            let anchor = &head.real()[star[k]];
-            for t in (0..FUTURE_STEPS).filter(|&t| mask[t]) {
-                anchor_sum += f64::from((anchor[t][0] - points[t][0]).hypot(anchor[t][1] - points[t][1]));
-                anchor_n += 1;
-            }
-            let future = s.future(a);
-            truth[k] = (0..FUTURE_STEPS).map(|t| future.get(t).map_or([0.0; 2], |st| [st.x, st.y])).collect();
-            valid[k] = (0..FUTURE_STEPS).map(|t| future.get(t).is_some_and(|st| st.valid)).collect();
-        }
-        grids.push(Grid {
-            id: c.id.clone(),
-            object_ids: c.pair.map(|a| s.agents[a].id).to_vec(),
-            cells: full.modes.iter().map(|m| (f64::from(m.confidence), m.anchors[0], m.anchors[1])).collect(),
-            trajectories,
-            truth,
-            valid,
-            star,
-            anchor_ade: anchor_sum / anchor_n.max(1) as f64,
-            frames: c.pair.map(|a| AgentFrame::new(&s.current_state(a))),
-        });
-        scenes.push(s.clone());
         bar.inc(1);
     }
+    anyhow::ensure!(!grids.is_empty(), "no scene could be predicted ({})", tally.line());
     bar.finish_and_clear();
 
     let (map0, cls0, reg0) = measure(&grids, &scenes)?;
@@ -281,7 +299,7 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
     // What the grids look like (DESIGN §7 aside): medians over scenes.
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
     };
     let diag: Vec<[f64; 5]> = grids.iter().map(Grid::diagnostics).collect();
     let col = |k: usize| median(diag.iter().map(|d| d[k]).collect());
@@ -307,7 +325,7 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
         "manoeuvres": MANOEUVRES, "manoeuvre_confusion_true_by_top_cell": confusion,
     });
     let md = format!(
-        "Validation: {} scenes of `{}`; alpha {}.\n\n\
+        "Validation: `{}`; {}Alpha {}.\n\n\
          | run | mAP | L_cls | L_reg (m²) | mAP gain per unit of loss removed |\n\
          | --- | ---: | ---: | ---: | ---: |\n\
          | as predicted | {map0:.4} | {cls0:.4} | {reg0:.2} | |\n\
@@ -319,8 +337,8 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
          modes are {mode_ade:.2} m from the truth on average, its nearest anchors {anchor_ade:.2} m; \
          the top cell's futures travel {predicted_travel:.1} m, the true ones {true_travel:.1} m. \
          The top cell's manoeuvre is the truth's for {agreed} of {total} agents (truth: {mix}).\n",
-        cases.len(),
         args.scenarios.display(),
+        tally.markdown(),
         args.alpha,
         rank = col(0),
         p_true = col(1),
@@ -331,7 +349,9 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
     );
     if let Some(out) = &args.out {
         let json = serde_json::json!({
-            "scenes": cases.len(), "alpha": args.alpha,
+            "scenes": grids.len(), "scenes_skipped": tally.skipped,
+            "implausible_states_ignored": tally.implausible_states_ignored,
+            "skipped_scenes": tally.skipped_scenes, "alpha": args.alpha,
             "as_predicted": {"map": map0, "cls_loss": cls0, "reg_loss": reg0},
             "confidences_blended": {"map": map_c, "cls_loss": cls_c},
             "trajectories_blended": {"map": map_r, "reg_loss": reg_r},

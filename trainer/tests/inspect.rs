@@ -9,8 +9,9 @@ fn inspect_prints_one_json_line_per_scenario() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let lines: Vec<serde_json::Value> =
         String::from_utf8(o.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(lines.len(), 2);
-    for (i, l) in lines.iter().enumerate() {
+    assert_eq!(lines.len(), 3, "two scenarios and the summary");
+    assert_eq!(lines[2], serde_json::json!({"scenes_used": 2, "scenes_skipped": 0, "implausible_states_ignored": 0}));
+    for (i, l) in lines[..2].iter().enumerate() {
         assert_eq!(l["index"], i);
         assert_eq!(l["objects_of_interest"].as_array().unwrap().len(), 2);
         assert!(l["map_points"].as_u64().unwrap() > 1000);
