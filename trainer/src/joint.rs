@@ -59,6 +59,9 @@ pub struct Air2Output {
     pub air: AirOutput,
     /// [N, K, K], padded rows and columns masked.
     pub joint: Tensor<3>,
+    /// [N, K, K]: the heads' interaction term alone (what `joint` adds to
+    /// the marginal product), for the loss's shrinkage of it.
+    pub interaction: Tensor<3>,
 }
 
 impl Air2Net {
@@ -96,7 +99,7 @@ impl Air2Net {
         let rows: Tensor<3> = agent_type.matmul(mask.clone()).reshape([n, K, 1]);
         let cols: Tensor<3> = partner_type.matmul(mask).reshape([n, 1, K]);
         let own: Tensor<3> = (air.logits.clone() * 2.0).reshape([n, K, 1]);
-        Air2Output { air, joint: joint + own + rows + cols }
+        Air2Output { air, interaction: joint.clone(), joint: joint + own + rows + cols }
     }
 
     pub fn to_onnx(&self, c: &Constants, height: usize, width: usize, metadata: &[(&str, String)]) -> Vec<u8> {
@@ -181,7 +184,13 @@ pub fn air2_loss(out: &Air2Output, b: &PairBatch, w: &Weights) -> [Tensor<1>; 4]
             .reshape([2, n])
             .sum_dim(0)
             .mean();
-    let total = reg.clone() * w.w_reg + (cls.clone() + marginal.clone() * w.w_m) * w.w_cls;
+    let mut total = reg.clone() * w.w_reg + (cls.clone() + marginal.clone() * w.w_m) * w.w_cls;
+    if w.w_int > 0.0 {
+        // Shrinks the interaction towards 0, i.e. the joint grid towards the
+        // marginal product, wherever the data does not pay for it: on scenes
+        // unlike the training ones the heads then add little, not noise.
+        total = total + out.interaction.clone().square().mean() * w.w_int;
+    }
     [total, cls, marginal, reg]
 }
 
@@ -190,6 +199,8 @@ pub struct Weights {
     pub w_cls: f32,
     pub w_reg: f32,
     pub w_m: f32,
+    /// Weight of the mean squared interaction logit (0: none, the paper's).
+    pub w_int: f32,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -223,6 +234,9 @@ pub struct Air2Config {
     pub w_reg: f32,
     #[serde(default = "default_one")]
     pub w_m: f32,
+    /// Weight of the penalty on the squared interaction logits (`Weights::w_int`).
+    #[serde(default)]
+    pub w_interaction: f32,
     #[serde(default)]
     pub seed: u64,
     #[serde(default = "crate::train::default_checkpoint")]
@@ -349,7 +363,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     model.visit(&mut TouchParams);
     let optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
     let (mut model, mut optim, start) = resume_from(out, model, optim, resume)?;
-    let weights = Weights { w_cls: cfg.w_cls, w_reg: cfg.w_reg, w_m: cfg.w_m };
+    let weights = Weights { w_cls: cfg.w_cls, w_reg: cfg.w_reg, w_m: cfg.w_m, w_int: cfg.w_interaction };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0a1e2);
     let draw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Pair> {
         (0..cfg.batch_size)
@@ -593,7 +607,7 @@ mod tests {
             shared: Tensor::zeros([2, SHARED], &d),
             pooled: Tensor::zeros([2, 1], &d),
         };
-        let out = Air2Output { air, joint };
+        let out = Air2Output { air, interaction: joint.clone() * 0.5, joint };
         // Pair: agent 0's anchor i* = 1, agent 1's j* = 0; futures all zero,
         // agent 0 valid at 10 steps, agent 1 at 4.
         let valid: Vec<f32> = (0..FUTURE_STEPS)
@@ -610,8 +624,16 @@ mod tests {
             future: Tensor::zeros([2, FUTURE_STEPS, 2], &d),
             valid: tensor(valid, [2, FUTURE_STEPS], &d),
         };
-        let w = Weights { w_cls: 60.0, w_reg: 1.0, w_m: 1.0 };
+        let w = Weights { w_cls: 60.0, w_reg: 1.0, w_m: 1.0, w_int: 0.0 };
         let [total, cls, marginal, reg] = air2_loss(&out, &batch, &w).map(|t| t.into_scalar::<f32>());
+        // The interaction penalty adds w_int x its mean square and changes
+        // nothing else.
+        let shrunk = Weights { w_int: 3.0, ..w };
+        let [total_int, cls_int, ..] = air2_loss(&out, &batch, &shrunk).map(|t| t.into_scalar::<f32>());
+        let mean_sq = crate::model::tensor_vec(out.interaction.clone().square().mean());
+        assert!(mean_sq[0] > 0.0);
+        assert!((total_int - total - 3.0 * mean_sq[0]).abs() < 1e-3, "{total_int} vs {total} + 3 x {}", mean_sq[0]);
+        assert_eq!(cls_int, cls);
 
         // By hand: G = (A + B^T) / 2, softmax over the 4 cells.
         let g = |i: usize, j: usize| (a[i][j] + b[j][i]) / 2.0;

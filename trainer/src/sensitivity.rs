@@ -248,8 +248,8 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
                 // Anchors are offsets from their base (constant velocity for
                 // newer models): compare them with the truth minus the base.
                 let features = air2::features::agent_features(s, a)?;
-                let truth = air2::anchors::MaskedTrajectory { points, valid: mask };
-                let points = meta.anchors.base.deviation(&truth, features.as_slice()).points;
+                let logged = air2::anchors::MaskedTrajectory { points, valid: mask };
+                let points = meta.anchors.base.deviation(&logged, features.as_slice()).points;
                 star[k] = meta.anchors.nearest_anchor(s.agents[a].agent_type, &points, &mask)?;
                 let head = meta.anchors.get(s.agents[a].agent_type).context("a predicted type has anchors")?;
                 let anchor = &head.real()[star[k]];
