@@ -157,3 +157,139 @@ fn stats_show_correlated_outcomes_and_the_pair_type_mix() {
         assert!(stats[t]["scenarios"].as_u64().unwrap() >= 5, "template {t} is generated: {}", stats[t]);
     }
 }
+
+/// Aggregates over the pair agents (`objects_of_interest`) and the scenes of
+/// a simulated file, as `air2-train stats` measures real WOMD.
+#[derive(Debug, Default)]
+struct Realism {
+    pair_agents: usize,
+    /// Slower than 1 m/s at the current step (queued, waiting, stopped).
+    slow_now: f64,
+    /// Faster by more than 2 m/s 8 s later, and slower by more than 2 m/s.
+    speeding_up: f64,
+    slowing_down: f64,
+    /// Heading changed by more than 30 degrees over 8 s (moving > 3 m).
+    turning: f64,
+    /// Pair agent more than 5 m from any lane point at the current step.
+    pair_off_map: f64,
+    /// Share of all agents at the current step more than 5 m from a lane.
+    agents_off_lanes: f64,
+    median_agents: f64,
+    median_map_points: f64,
+    /// Median step-to-step movement of standing pair agents (noise, m).
+    standing_jitter: f64,
+    /// States with an implausible speed (> 100 m/s): on background tracks, on the pair.
+    glitches_background: usize,
+    glitches_pair: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn realism(scenarios: &[Scenario]) -> Realism {
+    use air2::proto::waymo::map_feature::FeatureData;
+    let mut r = Realism::default();
+    let (mut agents, mut map_points, mut jitter) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut slow, mut up, mut down, mut turn, mut off, mut all, mut all_off) = (0, 0, 0, 0, 0, 0, 0);
+    for s in scenarios {
+        let mut lane_pts = Vec::new();
+        let mut points = 0;
+        for f in &s.map_features {
+            match &f.feature_data {
+                Some(FeatureData::Lane(l)) => {
+                    points += l.polyline.len();
+                    lane_pts.extend(l.polyline.iter().map(|p| [p.x(), p.y()]));
+                }
+                Some(FeatureData::RoadLine(l)) => points += l.polyline.len(),
+                Some(FeatureData::RoadEdge(l)) => points += l.polyline.len(),
+                Some(FeatureData::Crosswalk(c)) => points += c.polygon.len(),
+                Some(FeatureData::SpeedBump(c)) => points += c.polygon.len(),
+                Some(FeatureData::Driveway(c)) => points += c.polygon.len(),
+                Some(FeatureData::StopSign(_)) => points += 1,
+                None => {}
+            }
+        }
+        map_points.push(points as f64);
+        let off_lanes = |x: f64, y: f64| !lane_pts.iter().any(|p: &[f64; 2]| (p[0] - x).hypot(p[1] - y) < 5.0);
+        let mut here = 0;
+        for t in &s.tracks {
+            let pair = s.objects_of_interest.contains(&t.id());
+            for st in t.states.iter().filter(|st| st.valid()) {
+                if f64::from(st.velocity_x()).hypot(f64::from(st.velocity_y())) > 100.0 {
+                    if pair { r.glitches_pair += 1 } else { r.glitches_background += 1 }
+                }
+            }
+            let st = &t.states[10];
+            if st.valid() {
+                here += 1;
+                all += 1;
+                all_off += usize::from(off_lanes(st.center_x(), st.center_y()));
+            }
+        }
+        agents.push(here as f64);
+        for &id in &s.objects_of_interest {
+            let t = s.tracks.iter().find(|t| t.id() == id).unwrap();
+            let (a, b) = (&t.states[10], &t.states[90]);
+            assert!(a.valid() && b.valid());
+            r.pair_agents += 1;
+            let speed =
+                |st: &air2::proto::waymo::ObjectState| f64::from(st.velocity_x()).hypot(f64::from(st.velocity_y()));
+            let (v0, v8) = (speed(a), speed(b));
+            slow += usize::from(v0 < 1.0);
+            up += usize::from(v8 - v0 > 2.0);
+            down += usize::from(v8 - v0 < -2.0);
+            let d = (b.center_x() - a.center_x()).hypot(b.center_y() - a.center_y());
+            let dh = (f64::from(b.heading()) - f64::from(a.heading()) + std::f64::consts::PI)
+                .rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            turn += usize::from(d > 3.0 && dh.abs() > 30f64.to_radians());
+            off += usize::from(off_lanes(a.center_x(), a.center_y()));
+            for k in 1..91 {
+                let (p, c) = (&t.states[k - 1], &t.states[k]);
+                if p.valid() && c.valid() && speed(p) < 0.3 && speed(c) < 0.3 {
+                    jitter.push((c.center_x() - p.center_x()).hypot(c.center_y() - p.center_y()));
+                }
+            }
+        }
+    }
+    let n = r.pair_agents as f64;
+    r.slow_now = slow as f64 / n;
+    r.speeding_up = up as f64 / n;
+    r.slowing_down = down as f64 / n;
+    r.turning = turn as f64 / n;
+    r.pair_off_map = off as f64 / n;
+    r.agents_off_lanes = all_off as f64 / all as f64;
+    r.median_agents = median(agents);
+    r.median_map_points = median(map_points);
+    r.standing_jitter = median(jitter);
+    r
+}
+
+/// The simulator's scenes look like real traffic in the ways that matter
+/// for transfer (ranges around what real WOMD scenes measure): many pair
+/// agents stand or creep at the current step and pull away later, turns are
+/// common, speeds change, scenes are crowded with parked cars and
+/// pedestrians off the lanes, maps are dense, some maps are cut off before a
+/// pair agent, noise is small and smooth, and background tracks have the odd
+/// perception glitch (never the pair's).
+#[test]
+fn scenes_have_real_traffic_statistics() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate(dir.path(), "r.tfrecord", 200, 31, &[]);
+    let scenarios = read_scenarios(dir.path().join("r.tfrecord")).unwrap();
+    let r = realism(&scenarios);
+    assert_eq!(r.pair_agents, 400);
+    assert!((0.08..0.35).contains(&r.slow_now), "{r:?}");
+    assert!((0.15..0.55).contains(&r.speeding_up), "{r:?}");
+    assert!((0.1..0.45).contains(&r.slowing_down), "{r:?}");
+    assert!((0.14..0.4).contains(&r.turning), "{r:?}");
+    // A few in a hundred maps are cut off before a pair agent (real-dev-62: none by this measure, random-64: some).
+    assert!(r.pair_off_map > 0.0 && r.pair_off_map < 0.1, "{r:?}");
+    assert!((0.25..0.7).contains(&r.agents_off_lanes), "{r:?}");
+    assert!((14.0..45.0).contains(&r.median_agents), "{r:?}");
+    assert!((10_000.0..30_000.0).contains(&r.median_map_points), "{r:?}");
+    assert!(r.standing_jitter > 0.001 && r.standing_jitter < 0.03, "{r:?}");
+    assert!(r.glitches_background > 0 && r.glitches_pair == 0, "{r:?}");
+}

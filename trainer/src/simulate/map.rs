@@ -3,8 +3,8 @@
 //! the templates in local coordinates and written as WOMD `MapFeature`s.
 
 use air2::proto::waymo::{
-    self, BoundarySegment, Crosswalk, LaneCenter, LaneNeighbor, MapFeature, MapPoint, RoadEdge, RoadLine, SpeedBump,
-    StopSign, map_feature::FeatureData,
+    self, BoundarySegment, Crosswalk, Driveway, LaneCenter, LaneNeighbor, MapFeature, MapPoint, RoadEdge, RoadLine,
+    SpeedBump, StopSign, map_feature::FeatureData,
 };
 
 use super::geometry::{P2, Path};
@@ -49,6 +49,7 @@ pub struct Map {
     pub edges: Vec<(i64, RoadEdgeType, Path)>,
     pub crosswalks: Vec<(i64, [P2; 4])>,
     pub speed_bumps: Vec<(i64, [P2; 4])>,
+    pub driveways: Vec<(i64, [P2; 4])>,
     pub stop_signs: Vec<(i64, P2, Vec<i64>)>,
     pub signals: Vec<SignalLane>,
 }
@@ -131,6 +132,12 @@ impl Map {
     pub fn speed_bump(&mut self, corners: [P2; 4]) -> i64 {
         let id = self.id();
         self.speed_bumps.push((id, corners));
+        id
+    }
+
+    pub fn driveway(&mut self, corners: [P2; 4]) -> i64 {
+        let id = self.id();
+        self.driveways.push((id, corners));
         id
     }
 
@@ -225,6 +232,14 @@ impl Map {
             out.push(MapFeature {
                 id: Some(*id),
                 feature_data: Some(FeatureData::SpeedBump(SpeedBump {
+                    polygon: c.iter().map(|&p| to_world(p)).collect(),
+                })),
+            });
+        }
+        for (id, c) in &self.driveways {
+            out.push(MapFeature {
+                id: Some(*id),
+                feature_data: Some(FeatureData::Driveway(Driveway {
                     polygon: c.iter().map(|&p| to_world(p)).collect(),
                 })),
             });

@@ -121,7 +121,10 @@ fn pick_template(rng: &mut ChaCha8Rng) -> (Template, Kind) {
     use Template::*;
     let r: f64 = rng.random();
     let (opts, class): (&[Template], Kind) = if r < 0.6 {
-        (&[UnprotectedLeft, StopSign, AllWayStop, Merge, LaneChange, Following, Independent], Kind::Vehicle)
+        (
+            &[UnprotectedLeft, UnprotectedLeft, StopSign, AllWayStop, Merge, LaneChange, Following, Independent],
+            Kind::Vehicle,
+        )
     } else if r < 0.8 {
         (
             &[RightTurnPedestrian, RightTurnPedestrian, PedestrianCrossing, PedestrianCrossing, Independent],
@@ -154,7 +157,7 @@ fn cyclist(layout: &Layout, route: &Route, rng: &mut ChaCha8Rng, v: f64) -> Agen
 }
 
 fn speed_limit(layout: &Layout, r: &Route) -> f64 {
-    layout.map.get(r.pieces[0].0).speed_limit_mph * 0.44704
+    layout.map.get(r.pieces[0].0).speed_limit_mph * 0.44704 * layout.flow
 }
 
 fn agent_on(layout: &Layout, r: &Route, kind: Kind, size: (f64, f64), s: f64, v: f64, v_des: f64) -> Agent {
@@ -204,6 +207,10 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
     };
     let mut hidden_conflict = true;
     let mut yellow_at: Option<f64> = None;
+    // The pair's light is red until this many seconds after the current step.
+    let mut green_at: Option<f64> = None;
+    // A queue of standing vehicles behind pair agent A on this route.
+    let mut queue_behind: Option<Route> = None;
     // The pair: A (index 0) and B (index 1).
     match template {
         Template::UnprotectedLeft
@@ -269,12 +276,36 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                     b
                 }
             };
-            let _ = stop;
             let z = full_zone(&a, &b)?;
             gap.critical_gap = rng.random_range(1.0..2.0);
-            place(&mut a, z[0].0, eta_a);
             let mut b = b;
-            place(&mut b, z[1].0, eta_a + gap.critical_gap + n01(rng, 1.2));
+            let rb_stop = match (template, &b.stop_line) {
+                (Template::UnprotectedLeft, Some(StopLine::Signal { s, .. })) => Some(*s),
+                _ => None,
+            };
+            if layout.signal_cycle.is_some() && rng.random_bool(0.55) {
+                // Waiting at a red light (with a queue behind), which turns
+                // green `g` s after the current step.
+                let g = rng.random_range(0.3..4.0);
+                green_at = Some(g);
+                a.v = 0.0;
+                a.s = (stop - a.length / 2.0 - rng.random_range(0.3..1.5)).max(a.length);
+                let d = (z[0].0 - (a.s + a.length / 2.0)).max(0.0);
+                let eta = g + (2.0 * d / a.a_max).sqrt();
+                match rb_stop {
+                    // Oncoming traffic was held by the same red: B pulls
+                    // away from its own line at the same moment.
+                    Some(stop_b) if rng.random_bool(0.5) => {
+                        b.v = 0.0;
+                        b.s = (stop_b - b.length / 2.0 - rng.random_range(0.3..1.5)).max(b.length);
+                    }
+                    _ => place(&mut b, z[1].0, eta + gap.critical_gap + n01(rng, 1.2)),
+                }
+                queue_behind = Some(ra.clone());
+            } else {
+                place(&mut a, z[0].0, eta_a);
+                place(&mut b, z[1].0, eta_a + gap.critical_gap + n01(rng, 1.2));
+            }
             agents.push(a);
             agents.push(b);
         }
@@ -289,6 +320,12 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
             let stop = ra.stop_at.unwrap();
             let mut a = agent_on(&layout, &ra, kind, size, 0.0, rng.random_range(0.0..0.5) * vmax, vmax);
             a.s = (stop - size.0 / 2.0 - rng.random_range(1.0..15.0)).max(size.0);
+            if rng.random_bool(0.55) {
+                // Already stopped at the line, part of the way through its full stop.
+                a.v = 0.0;
+                a.s = (stop - size.0 / 2.0 - rng.random_range(0.3..2.0)).max(size.0);
+                a.stop_line = Some(StopLine::StopSign { s: stop, held: rng.random_range(0..8), released: false });
+            }
             // B: a major-road route whose path meets A's.
             let candidates: Vec<Route> = routes.iter().filter(|r| r.major && !r.bike).cloned().collect();
             let mut found = None;
@@ -360,8 +397,12 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         }
         Template::Following => {
             let junction = layout.kind == MapKind::Signal4;
+            let turning = junction && rng.random_bool(0.6);
             let r = pick(rng, &|r| {
-                r.maneuver == Maneuver::Straight && !r.bike && !r.stop_sign && (junction || r.approach == 0)
+                (r.maneuver == Maneuver::Straight || (turning && r.maneuver != Maneuver::Merge))
+                    && !r.bike
+                    && !r.stop_sign
+                    && (junction || r.approach == 0)
             })?;
             let speed = speed_limit(&layout, &r);
             let v = speed * rng.random_range(0.7..1.0);
@@ -376,10 +417,22 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
             let mut a =
                 agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), 0.0, v, v_lead * rng.random_range(0.97..1.1));
             a.s = b.s - (a.length + b.length) / 2.0 - v * rng.random_range(1.6..3.0) - 2.0;
-            if junction {
+            if junction && rng.random_bool(0.65) {
+                // Both queued at a red light that turns green.
+                green_at = Some(rng.random_range(0.3..4.0));
+                let stop = r.stop_at.unwrap_or(lead_s + 10.0);
+                b.v = 0.0;
+                a.v = 0.0;
+                b.s = (stop - b.length / 2.0 - rng.random_range(0.3..1.5)).max(b.length + a.length + 4.0);
+                a.s = b.s - (a.length + b.length) / 2.0 - rng.random_range(1.5..3.5);
+                queue_behind = Some(r.clone());
+            } else if junction {
                 yellow_at = Some(rng.random_range(2.0..5.0));
             } else if rng.random_bool(0.5) {
                 b.hidden_stop = Some((b.s + v * rng.random_range(2.0..5.0) + 10.0, rng.random_range(45..85)));
+            } else if rng.random_bool(0.6) {
+                // The leader changes its mind about its speed; the follower follows.
+                b.retarget = Some((rng.random_range(12..60), b.v_desired * rng.random_range(0.5..1.3)));
             }
             hidden_conflict = false;
             agents.push(a);
@@ -397,6 +450,13 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                 let arrive = 1.0 + if k == 0 { lead } else { rng.random_range(0.0..2.5) };
                 // Decelerating to the line: distance about v t / 2.
                 x.s = (r.stop_at.unwrap() - x.length / 2.0 - v * arrive / 2.0).max(x.length);
+                if k == 0 && rng.random_bool(0.5) {
+                    // Already stopped at its line.
+                    x.v = 0.0;
+                    x.s = (r.stop_at.unwrap() - x.length / 2.0 - rng.random_range(0.3..2.0)).max(x.length);
+                    let stop = r.stop_at.unwrap();
+                    x.stop_line = Some(StopLine::StopSign { s: stop, held: rng.random_range(0..8), released: false });
+                }
                 pair_agents.push(x);
             }
             full_zone(&pair_agents[0], &pair_agents[1])?;
@@ -404,7 +464,7 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
             agents.extend(pair_agents);
         }
         Template::Independent => {
-            let a = match class {
+            let mut a = match class {
                 Kind::Pedestrian if !layout.walks.is_empty() => {
                     let w = &layout.walks[rng.random_range(0..layout.walks.len())];
                     let vp = rng.random_range(0.9..1.6);
@@ -421,7 +481,10 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                     a
                 }
                 Kind::Vehicle => {
-                    let r = pick(rng, &|r| !r.bike)?;
+                    let turn = rng.random_bool(0.7);
+                    let r =
+                        pick(rng, &|r| !r.bike && (!turn || matches!(r.maneuver, Maneuver::Left | Maneuver::Right)))
+                            .or_else(|| pick(rng, &|r| !r.bike))?;
                     let speed = speed_limit(&layout, &r);
                     let mut a = agent_on(
                         &layout,
@@ -432,11 +495,16 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                         speed * rng.random_range(0.6..1.0),
                         speed,
                     );
-                    a.s = rng.random_range(5.0..r.path.length() * 0.3);
+                    a.s = match r.stop_at {
+                        Some(stop) if turn => (stop - a.length / 2.0 - rng.random_range(0.0..35.0)).max(a.length),
+                        _ => rng.random_range(5.0..r.path.length() * 0.3),
+                    };
                     a
                 }
             };
-            let rb = pick(rng, &|r| !r.bike)?;
+            let turn = rng.random_bool(0.7);
+            let rb = pick(rng, &|r| !r.bike && (!turn || matches!(r.maneuver, Maneuver::Left | Maneuver::Right)))
+                .or_else(|| pick(rng, &|r| !r.bike))?;
             let speed = speed_limit(&layout, &rb);
             let mut b = agent_on(
                 &layout,
@@ -447,7 +515,16 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                 speed * rng.random_range(0.6..1.0),
                 speed,
             );
-            b.s = rng.random_range(5.0..rb.path.length() * 0.3);
+            b.s = match rb.stop_at {
+                Some(stop) if turn => (stop - b.length / 2.0 - rng.random_range(0.0..35.0)).max(b.length),
+                _ => rng.random_range(5.0..rb.path.length() * 0.3),
+            };
+            // Often one of them is pulling away from a standstill.
+            for x in [&mut a, &mut b] {
+                if x.kind != Kind::Pedestrian && rng.random_bool(0.3) {
+                    x.v = x.v_desired * rng.random_range(0.0..0.3);
+                }
+            }
             let shared = a.pieces.iter().any(|p| b.pieces.iter().any(|q| q.0 == p.0));
             if shared || full_zone(&a, &b).is_some() {
                 return None;
@@ -486,8 +563,31 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         return None;
     }
 
+    // Gentle changes of desired speed (most real futures are not at one speed).
+    for a in agents.iter_mut() {
+        if a.retarget.is_none() && a.kind != Kind::Pedestrian && rng.random_bool(0.45) {
+            a.retarget = Some((rng.random_range(12..70), a.v_desired * rng.random_range(0.75..1.5)));
+        }
+    }
+    // A queue of standing vehicles behind A at the red light.
+    if let Some(route) = &queue_behind {
+        let speed = speed_limit(&layout, route);
+        for _ in 0..rng.random_range(0..=3) {
+            let last = agents.last().unwrap();
+            let (front_s, front_len) =
+                if agents.len() == 2 { (agents[0].s, agents[0].length) } else { (last.s, last.length) };
+            let size = vehicle_size(rng);
+            let mut q = agent_on(&layout, route, Kind::Vehicle, size, 0.0, 0.0, speed * rng.random_range(0.8..1.05));
+            q.s = front_s - (front_len + size.0) / 2.0 - rng.random_range(1.5..3.5);
+            if q.s < size.0 {
+                break;
+            }
+            agents.push(q);
+        }
+    }
+
     // Background traffic.
-    let n_background = rng.random_range(2..=12);
+    let n_background = rng.random_range(3..=16);
     for _ in 0..n_background {
         let r: f64 = rng.random();
         let mut b = if r < 0.62 {
@@ -557,6 +657,11 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         }
     }
 
+    roadside(rng, &layout, &mut agents);
+    for a in agents.iter_mut().skip(2) {
+        a.a_max *= rng.random_range(0.75..1.3);
+    }
+
     // Conflicts between every two moving agents whose paths meet.
     let mut conflicts = Vec::new();
     for i in 0..agents.len() {
@@ -589,8 +694,12 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
     let signal_state = move |t: usize, lane: i64| -> (bool, bool) {
         let Some((green, _)) = cycle else { return (true, false) };
         let group = groups.get(&lane).copied().unwrap_or(0);
-        // The pair's group turns yellow at `yellow_at` s when asked to.
-        let shift = yellow_at.map_or(0.0, |y| green - y);
+        // The pair's group turns yellow at `yellow_at` s when asked to, or
+        // is red until `green_at` s after the current step.
+        let shift = match green_at {
+            Some(g) => -(CURRENT as f64 * traffic::DT + g),
+            None => yellow_at.map_or(0.0, |y| green - y),
+        };
         phase(green, t, group, pair_group, shift)
     };
     let mut world = World { agents, conflicts, signal_go: Box::new(signal_state), pair, decision: Default::default() };
@@ -619,6 +728,129 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         return None;
     }
     Some(write_scenario(rng, &layout, &world, template, index))
+}
+
+/// Off the lanes, beside the road edges: parked cars (kerbside, in lots and
+/// driveways), pedestrians standing on the sidewalk and walking along it, as
+/// real scenes have many of, none of them on any moving agent's way.
+fn roadside(rng: &mut ChaCha8Rng, layout: &Layout, agents: &mut Vec<Agent>) {
+    let edges: Vec<&geometry::Path> = layout.map.edges.iter().map(|e| &e.2).filter(|p| p.length() > 15.0).collect();
+    if edges.is_empty() {
+        return;
+    }
+    let lane_pts: Vec<P2> = layout.map.lanes.iter().flat_map(|l| l.path.points.iter().step_by(4).copied()).collect();
+    let near = |pts: &[P2], q: P2, r: f64| {
+        pts.iter().any(|p| (p[0] - q[0]).abs() < r && (p[1] - q[1]).abs() < r && geometry::dist(*p, q) < r)
+    };
+    // Where moving agents go (their whole paths, every 2 m).
+    let mut busy: Vec<P2> = Vec::new();
+    let mark = |busy: &mut Vec<P2>, a: &Agent| {
+        if a.parked {
+            busy.push(a.position().0);
+        } else {
+            let (s0, s1) = reach(a);
+            let mut s = s0;
+            while s <= s1 {
+                busy.push(a.path.at(s));
+                s += 2.0;
+            }
+        }
+    };
+    for a in agents.iter() {
+        mark(&mut busy, a);
+    }
+    // A point `off` metres off a random road edge, on its side away from the lanes.
+    // Most of them near the pair, where the model's view is.
+    let focus = agents[0].position().0;
+    let spot = |rng: &mut ChaCha8Rng, off: f64| -> Option<(P2, f64, &geometry::Path, f64, f64)> {
+        let close = rng.random_bool(0.75);
+        let (e, s, p, h) = (0..6).find_map(|_| {
+            let e = edges[rng.random_range(0..edges.len())];
+            let s = rng.random_range(3.0..e.length() - 3.0);
+            let p = e.at(s);
+            (!close || geometry::dist(p, focus) < 60.0).then(|| (e, s, p, e.heading(s)))
+        })?;
+        for side in [1.0, -1.0] {
+            let q = [p[0] - side * off * h.sin(), p[1] + side * off * h.cos()];
+            let probe = [p[0] - side * 1.5 * h.sin(), p[1] + side * 1.5 * h.cos()];
+            if !near(&lane_pts, probe, 2.5) {
+                return Some((q, h, e, s, side));
+            }
+        }
+        None
+    };
+    let clear = |agents: &[Agent], b: &Agent, margin: f64| {
+        let (pb, hb) = b.position();
+        agents.iter().all(|o| {
+            let (po, ho) = o.position();
+            geometry::dist(pb, po) > 20.0
+                || !boxes_overlap(
+                    (pb, hb, b.length + margin, b.width + margin),
+                    (po, ho, o.length + margin, o.width + margin),
+                )
+        })
+    };
+    // Pedestrians walking along the sidewalk.
+    for _ in 0..rng.random_range(0..=4) {
+        let Some((_, _, e, s, side)) = spot(rng, 2.5) else { continue };
+        let off = side * rng.random_range(2.0..3.0);
+        let len = rng.random_range(15.0f64..40.0).min(e.length() - s);
+        if len < 8.0 {
+            continue;
+        }
+        let walk_pts: Vec<P2> = (0..=(len as usize))
+            .map(|k| {
+                let t = s + k as f64;
+                let (p, h) = (e.at(t), e.heading(t));
+                [p[0] - off * h.sin(), p[1] + off * h.cos()]
+            })
+            .collect();
+        if walk_pts.iter().any(|&q| near(&lane_pts, q, 3.0) || near(&busy, q, 2.0)) {
+            continue;
+        }
+        let mut path = geometry::Path::new(walk_pts);
+        if rng.random_bool(0.5) {
+            path = path.reversed();
+        }
+        let vp = rng.random_range(0.8..1.6);
+        let p = pedestrian(rng, &path, vp);
+        if clear(agents, &p, 1.0) {
+            mark(&mut busy, &p);
+            agents.push(p);
+        }
+    }
+    // Standing pedestrians and parked cars.
+    let n_peds = rng.random_range(0..=10);
+    let n_cars = rng.random_range(6..=30);
+    for k in 0..n_peds + n_cars {
+        let car = k >= n_peds;
+        let off = if car { rng.random_range(3.8..7.0) } else { rng.random_range(1.5..4.0) };
+        let Some((q, h, ..)) = spot(rng, off) else {
+            continue;
+        };
+        let mut h = if rng.random_bool(0.5) { h } else { h + PI };
+        if car && rng.random_bool(0.25) {
+            h += std::f64::consts::FRAC_PI_2; // nose-in, in a lot or a driveway
+        }
+        let (length, width) = if car {
+            let (l, w) = vehicle_size(rng);
+            (l.min(5.3), w.min(2.1))
+        } else {
+            (rng.random_range(0.5..0.9), rng.random_range(0.5..0.9))
+        };
+        let reach_r = length / 2.0 + 1.5;
+        if near(&lane_pts, q, if car { reach_r + 1.0 } else { 2.0 }) || near(&busy, q, reach_r) {
+            continue;
+        }
+        let path = geometry::Path::new(vec![q, [q[0] + h.cos(), q[1] + h.sin()]]);
+        let kind = if car { Kind::Vehicle } else { Kind::Pedestrian };
+        let mut b = Agent::new(kind, length, width, path, 0.0, 0.0, 1.0);
+        b.parked = true;
+        if clear(agents, &b, 0.6) {
+            mark(&mut busy, &b);
+            agents.push(b);
+        }
+    }
 }
 
 /// Signal phase: (may go, caution). Two groups alternate green, 3 s yellow,
@@ -688,9 +920,25 @@ fn write_scenario(
         let start = rng.random_range(20..80);
         (k, start, start + rng.random_range(1..=6))
     });
-    let pos_sd = rng.random_range(0.02..0.04);
-    let head_sd = rng.random_range(0.004..0.03);
-    let vel_sd = rng.random_range(0.02..0.03);
+    // Perception noise like real tracks': a slowly wandering offset (AR(1),
+    // about 1 s correlation) on position and heading, a little white noise
+    // on top; velocities either the tracker's finite differences of the noisy
+    // positions or the true velocity with small noise; box sizes fixed per
+    // track or jittering per step.
+    let pos_sd = rng.random_range(0.005..0.03);
+    let head_sd = rng.random_range(0.001..0.01);
+    let finite_diff = rng.random_bool(0.5);
+    let size_jitter = rng.random_bool(0.5);
+    // A perception glitch: one state of a background track with an
+    // implausible speed (readers treat it as invalid).
+    let glitch = rng
+        .random_bool(0.08)
+        .then(|| {
+            let k = rng.random_range(0..agents.len());
+            (k, rng.random_range(0..STEPS), rng.random_range(100.0..180.0))
+        })
+        .filter(|&(k, _, _)| k >= 2 && k != sdc);
+    const RHO: f64 = 0.9;
     let tracks: Vec<Track> = order
         .iter()
         .map(|&k| {
@@ -705,35 +953,66 @@ fn write_scenario(
                 Kind::Pedestrian => 1.75,
                 Kind::Cyclist => 1.7,
             };
-            let states = (0..STEPS)
+            let innov = (1.0 - RHO * RHO).sqrt();
+            let (mut ex, mut ey, mut eh) = (n(rng, pos_sd), n(rng, pos_sd), n(rng, head_sd));
+            let noisy: Vec<Option<(P2, f64, f64)>> = (0..STEPS)
                 .map(|t| {
+                    ex = RHO * ex + innov * n(rng, pos_sd);
+                    ey = RHO * ey + innov * n(rng, pos_sd);
+                    eh = RHO * eh + innov * n(rng, head_sd);
                     let dropped = dropout.is_some_and(|(dk, s0, s1)| dk == k && (s0..s1).contains(&t));
-                    match a.states[t] {
-                        Some((p, h, v)) if !dropped => {
-                            let noisy = [p[0] + n(rng, pos_sd), p[1] + n(rng, pos_sd)];
-                            let w = to_world(noisy);
-                            let heading = geometry::wrap(h + rot + n(rng, head_sd));
-                            let vx = v * (h + rot).cos() + n(rng, vel_sd);
-                            let vy = v * (h + rot).sin() + n(rng, vel_sd);
-                            ObjectState {
-                                center_x: Some(w[0]),
-                                center_y: Some(w[1]),
-                                center_z: Some(z_at(p) + height / 2.0),
-                                length: Some(a.length as f32),
-                                width: Some(a.width as f32),
-                                height: Some(height as f32),
-                                heading: Some(heading as f32),
-                                velocity_x: Some(vx as f32),
-                                velocity_y: Some(vy as f32),
-                                valid: Some(true),
+                    a.states[t].filter(|_| !dropped).map(|(p, h, v)| {
+                        let q = [p[0] + ex + n(rng, 0.002), p[1] + ey + n(rng, 0.002)];
+                        (q, h + eh + n(rng, 0.0003), v)
+                    })
+                })
+                .collect();
+            let states = (0..STEPS)
+                .map(|t| match noisy[t] {
+                    Some((q, h, v)) => {
+                        let w = to_world(q);
+                        let true_h = a.states[t].map_or(h, |s| s.1);
+                        let (mut vx, mut vy) = (v * true_h.cos() + n(rng, 0.01), v * true_h.sin() + n(rng, 0.01));
+                        if finite_diff {
+                            let prev = t.checked_sub(1).and_then(|u| noisy[u]);
+                            let next = noisy.get(t + 1).copied().flatten();
+                            let d = match (prev, next) {
+                                (Some(p0), Some(p1)) => Some(([p1.0[0] - p0.0[0], p1.0[1] - p0.0[1]], 0.2)),
+                                (Some(p0), None) => Some(([q[0] - p0.0[0], q[1] - p0.0[1]], 0.1)),
+                                (None, Some(p1)) => Some(([p1.0[0] - q[0], p1.0[1] - q[1]], 0.1)),
+                                _ => None,
+                            };
+                            if let Some((d, dt)) = d {
+                                (vx, vy) = (d[0] / dt, d[1] / dt);
                             }
                         }
-                        _ => ObjectState {
-                            center_z: Some(-rng.random_range(1e-4..1e-2)),
-                            valid: Some(false),
-                            ..Default::default()
-                        },
+                        // Into the world frame.
+                        let (vx, vy) = (vx * rot.cos() - vy * rot.sin(), vx * rot.sin() + vy * rot.cos());
+                        let (vx, vy) = match glitch {
+                            Some((gk, gt, speed)) if gk == k && gt == t => {
+                                (speed * (h + rot).cos(), speed * (h + rot).sin())
+                            }
+                            _ => (vx, vy),
+                        };
+                        let (dl, dw) = if size_jitter { (n(rng, 0.02), n(rng, 0.015)) } else { (0.0, 0.0) };
+                        ObjectState {
+                            center_x: Some(w[0]),
+                            center_y: Some(w[1]),
+                            center_z: Some(z_at(q) + height / 2.0),
+                            length: Some((a.length + dl.clamp(-0.06, 0.06)) as f32),
+                            width: Some((a.width + dw.clamp(-0.05, 0.05)) as f32),
+                            height: Some(height as f32),
+                            heading: Some(geometry::wrap(h + rot) as f32),
+                            velocity_x: Some(vx as f32),
+                            velocity_y: Some(vy as f32),
+                            valid: Some(true),
+                        }
                     }
+                    None => ObjectState {
+                        center_z: Some(-rng.random_range(1e-4..1e-2)),
+                        valid: Some(false),
+                        ..Default::default()
+                    },
                 })
                 .collect();
             Track { id: Some(ids[k]), object_type: Some(object_type as i32), states }
@@ -781,7 +1060,7 @@ fn write_scenario(
         current_time_index: Some(CURRENT as i32),
         tracks,
         dynamic_map_states,
-        map_features: layout.map.features(&map_point),
+        map_features: crop(rng, layout.map.features(&map_point), agents[0].states[CURRENT].map(|s| to_world(s.0))),
         sdc_track_index: Some(track_index(sdc)),
         objects_of_interest: ooi,
         tracks_to_predict: ttp
@@ -815,6 +1094,48 @@ fn write_scenario(
         attempts: 0,
     };
     (scenario, summary)
+}
+
+/// About one scene in 25 has its map cut off (as when a map was rebuilt
+/// from sampled points): only what lies within a disc that stops short of
+/// pair agent A's position (at `a`) is drawn, so A starts off the map.
+fn crop(rng: &mut ChaCha8Rng, features: Vec<waymo::MapFeature>, a: Option<P2>) -> Vec<waymo::MapFeature> {
+    use waymo::map_feature::FeatureData;
+    let Some(a) = a.filter(|_| rng.random_bool(0.04)) else { return features };
+    let (angle, d) = (rng.random_range(-PI..PI), rng.random_range(40.0..90.0));
+    let c = [a[0] + d * angle.cos(), a[1] + d * angle.sin()];
+    let r = d - rng.random_range(2.0..10.0);
+    let inside = |p: &MapPoint| (p.x() - c[0]).hypot(p.y() - c[1]) < r;
+    let keep_line = |v: &mut Vec<MapPoint>| {
+        v.retain(|p| inside(p));
+        v.len() >= 2
+    };
+    features
+        .into_iter()
+        .filter_map(|mut f| {
+            let keep = match f.feature_data.as_mut()? {
+                FeatureData::Lane(l) => {
+                    let n = l.polyline.len();
+                    let keep = keep_line(&mut l.polyline);
+                    if l.polyline.len() < n {
+                        // Indices into the old polyline no longer hold.
+                        l.left_boundaries.clear();
+                        l.right_boundaries.clear();
+                        l.left_neighbors.clear();
+                        l.right_neighbors.clear();
+                    }
+                    keep
+                }
+                FeatureData::RoadLine(l) => keep_line(&mut l.polyline),
+                FeatureData::RoadEdge(l) => keep_line(&mut l.polyline),
+                FeatureData::Crosswalk(x) => x.polygon.iter().all(inside),
+                FeatureData::SpeedBump(x) => x.polygon.iter().all(inside),
+                FeatureData::Driveway(x) => x.polygon.iter().all(inside),
+                FeatureData::StopSign(x) => x.position.as_ref().is_some_and(inside),
+            };
+            keep.then_some(f)
+        })
+        .collect()
 }
 
 /// An agent "waited" when its partner held it back (for half a second or

@@ -72,6 +72,9 @@ pub struct Layout {
     /// Signal cycle: seconds of green (then 3 s yellow, 1 s all-red) per group,
     /// and the offset into the cycle at step 0.
     pub signal_cycle: Option<(f64, f64)>,
+    /// How fast traffic flows against the speed limit today (congestion,
+    /// narrow streets, caution): desired speeds are the limit times this.
+    pub flow: f64,
 }
 
 fn route_from(map: &Map, lanes: &[i64], approach: usize, maneuver: Maneuver) -> Route {
@@ -119,7 +122,7 @@ fn junction<R: Rng>(rng: &mut R, legs: usize, signal: bool) -> Layout {
     let stop_leg = |i: usize| all_way || (legs == 3 && i == 1);
     let mut map = Map::new(rng.random_range(100..400));
     let w = rng.random_range(3.2..3.9);
-    let speed = [25.0, 30.0, 35.0, 40.0][rng.random_range(0..4)];
+    let speed = [25.0, 25.0, 30.0, 35.0, 40.0][rng.random_range(0..5)];
     let bike = rng.random_bool(0.5);
     let angles: Vec<f64> = (0..legs)
         .map(|i| {
@@ -360,7 +363,7 @@ fn junction<R: Rng>(rng: &mut R, legs: usize, signal: bool) -> Layout {
     } else {
         MapKind::StopT
     };
-    Layout { kind, map, routes, walks, parking, signal_cycle }
+    Layout { kind, map, routes, walks, parking, signal_cycle, flow: 1.0 }
 }
 
 /// A point on the road edge of leg `l` at `radius` from the centre: on its
@@ -379,7 +382,7 @@ struct Corridor {
 }
 
 fn corridor<R: Rng>(rng: &mut R, map: &mut Map, centre: &Path, n_fwd: usize, n_back: usize, w: f64) -> Corridor {
-    let speed = [25.0, 35.0, 45.0, 55.0][rng.random_range(0..4)];
+    let speed = [25.0, 30.0, 35.0, 45.0, 55.0][rng.random_range(0..5)];
     let lane_type = if speed >= 55.0 && n_back == 0 { LaneType::TypeFreeway } else { LaneType::TypeSurfaceStreet };
     let mut fwd = Vec::new();
     for k in 0..n_fwd {
@@ -463,7 +466,7 @@ fn midblock<R: Rng>(rng: &mut R) -> Layout {
         }
     }
     let parking = (0..4).map(|k| (along(-60.0 + 40.0 * k as f64, -(half + 1.2)), h)).collect();
-    Layout { kind: MapKind::Midblock, map, routes, walks, parking, signal_cycle: None }
+    Layout { kind: MapKind::Midblock, map, routes, walks, parking, signal_cycle: None, flow: 1.0 }
 }
 
 fn merge<R: Rng>(rng: &mut R) -> Layout {
@@ -519,7 +522,7 @@ fn merge<R: Rng>(rng: &mut R) -> Layout {
     for &l in &c.back {
         routes.push(route_from(&map, &[l], 2, Maneuver::Straight));
     }
-    Layout { kind: MapKind::Merge, map, routes, walks: vec![], parking: vec![], signal_cycle: None }
+    Layout { kind: MapKind::Merge, map, routes, walks: vec![], parking: vec![], signal_cycle: None, flow: 1.0 }
 }
 
 fn split(p: &Path, s: f64) -> (Path, Path) {
@@ -575,16 +578,86 @@ fn multilane<R: Rng>(rng: &mut R) -> Layout {
             });
         }
     }
-    Layout { kind: MapKind::Multilane, map, routes, walks: vec![], parking: vec![], signal_cycle: None }
+    Layout { kind: MapKind::Multilane, map, routes, walks: vec![], parking: vec![], signal_cycle: None, flow: 1.0 }
 }
 
 pub fn build<R: Rng>(rng: &mut R, kind: MapKind) -> Layout {
-    match kind {
+    let mut layout = match kind {
         MapKind::Signal4 => junction(rng, 4, true),
         MapKind::AllWay4 => junction(rng, 4, false),
         MapKind::StopT => junction(rng, 3, false),
         MapKind::Merge => merge(rng),
         MapKind::Midblock => midblock(rng),
         MapKind::Multilane => multilane(rng),
+    };
+    dress(rng, &mut layout.map);
+    layout.flow = if rng.random_bool(0.45) { rng.random_range(0.45..0.85) } else { rng.random_range(0.85..1.15) };
+    layout
+}
+
+/// Makes a template's map look more like a real road network around it:
+/// the back of the sidewalk beyond every road edge, driveways, and side
+/// streets (no agent drives on them) leaving the roads at random angles.
+fn dress<R: Rng>(rng: &mut R, map: &mut Map) {
+    let lane_pts: Vec<P2> = map.lanes.iter().flat_map(|l| l.path.points.iter().step_by(4).copied()).collect();
+    let near_lane = |q: P2, r: f64| {
+        lane_pts.iter().any(|p| (p[0] - q[0]).abs() < r && (p[1] - q[1]).abs() < r && super::geometry::dist(*p, q) < r)
+    };
+    // Which side of an edge is away from the lanes (+1 left, -1 right).
+    let outward = |p: &Path, s: f64| -> Option<f64> {
+        let (q, h) = (p.at(s), p.heading(s));
+        [1.0, -1.0].into_iter().find(|side| !near_lane([q[0] - side * 1.5 * h.sin(), q[1] + side * 1.5 * h.cos()], 2.5))
+    };
+    let edges: Vec<Path> = map.edges.iter().map(|e| e.2.clone()).filter(|p| p.length() > 30.0).collect();
+    for e in &edges {
+        if let Some(side) = outward(e, e.length() / 2.0) {
+            let back = rng.random_range(3.0..5.5);
+            map.edge(RoadEdgeType::TypeRoadEdgeBoundary, Path::new(e.offset(side * back).resampled(SPACING)));
+        }
+    }
+    let long: Vec<&Path> = edges.iter().filter(|p| p.length() > 70.0).collect();
+    if long.is_empty() {
+        return;
+    }
+    for _ in 0..rng.random_range(2..=5) {
+        let e = long[rng.random_range(0..long.len())];
+        let s = rng.random_range(20.0..e.length() - 20.0);
+        let Some(side) = outward(e, s) else { continue };
+        let (p, h) = (e.at(s), e.heading(s));
+        let heading = h + side * FRAC_PI_2 + rng.random_range(-0.35..0.35);
+        let start = [p[0] + 0.5 * heading.cos(), p[1] + 0.5 * heading.sin()];
+        let w = rng.random_range(3.0..3.6);
+        let centre = road(start, heading, rng.random_range(80.0..180.0), rng.random_range(-0.5..0.5), SPACING);
+        let speed = 25.0;
+        let out =
+            map.lane(Path::new(centre.offset(-w / 2.0).resampled(SPACING)), LaneType::TypeSurfaceStreet, speed, false);
+        let inn = map.lane(
+            Path::new(centre.offset(w / 2.0).reversed().resampled(SPACING)),
+            LaneType::TypeSurfaceStreet,
+            speed,
+            false,
+        );
+        let _ = (out, inn);
+        if rng.random_bool(0.6) {
+            map.line(RoadLineType::TypeSolidDoubleYellow, Path::new(centre.resampled(SPACING)));
+        }
+        for off in [w + 0.3, -(w + 0.3)] {
+            map.edge(RoadEdgeType::TypeRoadEdgeBoundary, Path::new(centre.offset(off).resampled(SPACING)));
+        }
+        if rng.random_bool(0.6) {
+            let back = w + rng.random_range(3.0..5.0);
+            for off in [back, -back] {
+                map.edge(RoadEdgeType::TypeRoadEdgeBoundary, Path::new(centre.offset(off).resampled(SPACING)));
+            }
+        }
+    }
+    for _ in 0..rng.random_range(0..=5) {
+        let e = long[rng.random_range(0..long.len())];
+        let s = rng.random_range(5.0..e.length() - 5.0);
+        let Some(side) = outward(e, s) else { continue };
+        let (p, h) = (e.at(s), e.heading(s));
+        let depth = rng.random_range(4.0..7.0);
+        let c = [p[0] - side * depth / 2.0 * h.sin(), p[1] + side * depth / 2.0 * h.cos()];
+        map.driveway(rect(c, h, rng.random_range(3.5..7.0), depth));
     }
 }

@@ -55,6 +55,12 @@ pub struct Agent {
     /// A stop the agent makes for reasons not modelled (following template):
     /// (route s, release step).
     pub hidden_stop: Option<(f64, usize)>,
+    /// A change of mind about the desired speed: (step, new desired speed),
+    /// for the gentle accelerations and decelerations of real traffic.
+    pub retarget: Option<(usize, f64)>,
+    /// Highest speed the path's curvature allows (lateral 2.5 m/s²), every
+    /// 2 m along it; filled in when the world runs.
+    curve_cap: Vec<f64>,
     /// Noise-free state per step (centre, heading, speed); None = not there.
     pub states: Vec<Option<(P2, f64, f64)>>,
     pub gone: bool,
@@ -87,6 +93,8 @@ impl Agent {
             parked: false,
             stop_line: None,
             hidden_stop: None,
+            retarget: None,
+            curve_cap: Vec::new(),
             states: Vec::with_capacity(STEPS),
             gone: false,
             pair_binding_steps: 0,
@@ -221,6 +229,10 @@ pub struct World {
 impl World {
     /// Runs the 91 steps; states are recorded before each move.
     pub fn run(&mut self, rng: &mut ChaCha8Rng) {
+        for a in self.agents.iter_mut().filter(|a| a.kind != Kind::Pedestrian && !a.parked) {
+            let n = (a.path.length() / 2.0) as usize + 2;
+            a.curve_cap = (0..n).map(|k| (2.5 / a.path.curvature(k as f64 * 2.0).max(1e-4)).sqrt()).collect();
+        }
         for t in 0..STEPS {
             for a in self.agents.iter_mut() {
                 let state = a.active(t).then(|| {
@@ -228,6 +240,13 @@ impl World {
                     (p, h, a.v)
                 });
                 a.states.push(state);
+            }
+            for a in self.agents.iter_mut() {
+                if let Some((step, v)) = a.retarget
+                    && step == t
+                {
+                    a.v_desired = v;
+                }
             }
             self.decide(t, rng);
             let acc: Vec<f64> = (0..self.agents.len()).map(|i| self.acceleration(i, t)).collect();
@@ -299,7 +318,14 @@ impl World {
                 let (y, o) = if g.yielder == i { (0, 1) } else { (1, 0) };
                 let (dy, ty, dov, tov) = if y == 0 { (di, ti, dj, tj) } else { (dj, tj, di, ti) };
                 let ya = &self.agents[conf.agents[y]];
-                let released = !matches!(ya.stop_line, Some(StopLine::StopSign { released: false, .. }));
+                let held_by_red = match ya.stop_line {
+                    Some(StopLine::Signal { s, lane }) if ya.s + ya.length / 2.0 < s + 0.5 => {
+                        !(self.signal_go)(t, lane).0
+                    }
+                    _ => false,
+                };
+                let released =
+                    !held_by_red && !matches!(ya.stop_line, Some(StopLine::StopSign { released: false, .. }));
                 let decision_d =
                     (ya.v * ya.v / (2.0 * 2.5) + 6.0).max(if ya.kind == Kind::Pedestrian { 3.0 } else { 20.0 });
                 if !(released && (dy < decision_d || ty < 4.0)) && dy > 0.0 {
@@ -352,11 +378,11 @@ impl World {
         let front = a.s + a.length / 2.0;
         // Desired speed, capped by the curvature ahead (lateral 2.5 m/s²).
         let mut v0 = a.v_desired;
-        if a.kind != Kind::Pedestrian {
-            let mut s = a.s;
-            while s < a.s + a.v * 3.0 + 10.0 {
-                v0 = v0.min((2.5 / a.path.curvature(s).max(1e-4)).sqrt());
-                s += 2.0;
+        if !a.curve_cap.is_empty() {
+            let last = a.curve_cap.len() - 1;
+            let (k0, k1) = ((a.s / 2.0).floor() as usize, ((a.s + a.v * 3.0 + 10.0) / 2.0).ceil() as usize);
+            for &cap in &a.curve_cap[k0.min(last)..=k1.min(last)] {
+                v0 = v0.min(cap);
             }
         }
         let v0 = v0.max(1.0);
