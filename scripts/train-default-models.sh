@@ -18,6 +18,10 @@ AIR_STEPS=${AIR_STEPS:-300}
 AIR2_STEPS=${AIR2_STEPS:-150}
 VERSION=${VERSION:-interim}
 W_CLS=${W_CLS:-60}
+# Shrinkage of AIR²'s interaction logits (trainer/src/joint.rs, w_interaction).
+W_INT=${W_INT:-0}
+# What the anchors are offsets from: last-velocity or origin (`anchors --base`).
+ANCHOR_BASE=${ANCHOR_BASE:-last-velocity}
 VALIDATION_SCENES=${VALIDATION_SCENES:-300}
 VALIDATION_SEED=${VALIDATION_SEED:-7001}
 if [ "$VALIDATION_SEED" = "$SEED" ] || [ "$VALIDATION_SEED" = 9001 ]; then
@@ -34,7 +38,7 @@ log() { echo "$(date -u +%FT%TZ) $*" | tee -a "$WORK/train.log"; }
 step() { local s=$SECONDS; log "+ $*"; "$@"; log "  took $((SECONDS - s)) s"; }
 step $T simulate --scenarios "$SCENARIOS" --seed "$SEED" --out "$WORK/data/train.tfrecord"
 step $T examples --scenarios "$WORK/data/train.tfrecord" --out "$WORK/data/shard"
-step $T anchors --shards "$WORK/data/shard" --out "$WORK/data/anchors.json"
+step $T anchors --shards "$WORK/data/shard" --out "$WORK/data/anchors.json" --base "$ANCHOR_BASE"
 cat > "$WORK/air.toml" <<TOML
 shards = ["$WORK/data/shard"]
 anchors = "$WORK/data/anchors.json"
@@ -62,6 +66,7 @@ version = "$VERSION"
 steps = $AIR2_STEPS
 seed = $SEED
 w_cls = $W_CLS
+w_interaction = $W_INT
 TOML
 step $T train-air2 --config "$WORK/joint.toml"
 step $T simulate --scenarios "$VALIDATION_SCENES" --seed "$VALIDATION_SEED" --out "$WORK/data/validation.tfrecord"

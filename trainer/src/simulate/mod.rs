@@ -122,7 +122,21 @@ fn pick_template(rng: &mut ChaCha8Rng) -> (Template, Kind) {
     let r: f64 = rng.random();
     let (opts, class): (&[Template], Kind) = if r < 0.6 {
         (
-            &[UnprotectedLeft, UnprotectedLeft, StopSign, AllWayStop, Merge, LaneChange, Following, Independent],
+            // Following (queues included) three times over: real pairs chosen
+            // by how close their paths come are often one behind the other,
+            // and wait or go together (docs/sim-vs-real.md).
+            &[
+                UnprotectedLeft,
+                UnprotectedLeft,
+                StopSign,
+                AllWayStop,
+                Merge,
+                LaneChange,
+                Following,
+                Following,
+                Following,
+                Independent,
+            ],
             Kind::Vehicle,
         )
     } else if r < 0.8 {
