@@ -589,7 +589,7 @@ mod tests {
         assert!(e.contains(&sha) && e.contains(&other_sha) && e.contains("air2-joint"), "names both: {e}");
         let newer = ModelMetadata { version: "2027-01-01".into(), ..air.clone() };
         let e = refused(&joint, &newer, &sha);
-        assert!(e.contains("version 2026-12-12 ") && e.contains("version 2027-01-01 "), "{e}");
+        assert!(e.contains(&format!("version {} ", air.version)) && e.contains("version 2027-01-01 "), "{e}");
         let renamed = ModelMetadata { name: "other-air".into(), ..air.clone() };
         assert!(refused(&joint, &renamed, &sha).contains("`other-air`"));
         let unrecorded = ModelMetadata { partner_air: None, ..joint.clone() };

@@ -49,6 +49,7 @@ async fn the_shipped_pair_is_served_together() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rerasterized_air2_is_refused_with_another_air() {
     let shipped_sha = sha256_hex(DEFAULT_AIR);
+    let shipped_version = format!("version {} ", ModelMetadata::from_onnx(DEFAULT_AIR).unwrap().version);
     // Another version of the AIR model, raster config and all else equal.
     let newer = ModelSources { air: other_air(|m| m.version = "2027-01-01".into()), ..builtin() };
     let e = refusal(&newer);
@@ -56,7 +57,7 @@ async fn a_rerasterized_air2_is_refused_with_another_air() {
     for want in [
         "models/air2.onnx",
         "air2-joint",
-        "version 2026-12-12 ",
+        shipped_version.as_str(),
         shipped_sha.as_str(),
         "version 2027-01-01 ",
         newer_sha.as_str(),

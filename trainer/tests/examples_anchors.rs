@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use air2::anchors::AnchorSet;
+use air2::anchors::{AnchorBase, AnchorSet};
 use air2::features::{FEATURE_LEN, agent_features};
 use air2::frame::future_in_agent_frame;
 use air2::raster::{RasterConfig, Rasterizer};
@@ -60,6 +60,18 @@ fn shards_hold_the_library_computation_and_anchors_fit() {
     // Deterministic for a seed.
     run(&["anchors", "--shards", &d("shard"), "--out", &d("anchors2.json")]);
     assert_eq!(std::fs::read(d("anchors.json")).unwrap(), std::fs::read(d("anchors2.json")).unwrap());
+    // By default the anchors are deviations from constant velocity, which
+    // end much nearer the origin than the futures themselves (the paper's
+    // anchors, `--base origin`).
+    assert_eq!(set.base, AnchorBase::LastVelocity);
+    run(&["anchors", "--shards", &d("shard"), "--out", &d("anchors-origin.json"), "--base", "origin"]);
+    let origin: AnchorSet = serde_json::from_str(&std::fs::read_to_string(d("anchors-origin.json")).unwrap()).unwrap();
+    assert_eq!(origin.base, AnchorBase::Origin);
+    let reach = |s: &AnchorSet| {
+        let ends: Vec<f32> = s.vehicle.real().iter().map(|a| a[79][0].hypot(a[79][1])).collect();
+        ends.iter().sum::<f32>() / ends.len() as f32
+    };
+    assert!(reach(&set) < 0.5 * reach(&origin), "deviations {} m vs futures {} m at 8 s", reach(&set), reach(&origin));
 
     run(&["examples", "--scenarios", &d("s.tfrecord"), "--out", &d("pairs"), "--kind", "interaction-green"]);
     let meta: serde_json::Value =
