@@ -751,7 +751,8 @@ mod tests {
         let far = traj(|t| [(t + 1) as f32, 50.0]);
         let mid = traj(|t| [(t + 1) as f32 * 0.5, -20.0]);
         let head = TypeAnchors::new(vec![far, mid]).unwrap();
-        let set = AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head, base: AnchorBase::Origin };
+        let set =
+            AnchorSet { vehicle: head.clone(), pedestrian: head.clone(), cyclist: head, base: AnchorBase::Origin };
         // A stationary agent is nearest to the zero padding, which must not win.
         let zero = [[0.0; 2]; FUTURE_STEPS];
         let j = set.nearest_anchor(AgentType::Vehicle, &zero, &[true; FUTURE_STEPS]).unwrap();
@@ -887,9 +888,8 @@ mod tests {
         assert_eq!(AnchorBase::Origin.offsets(&f), [[0.0; 2]; FUTURE_STEPS]);
         let t = all_valid(traj(|i| [i as f32, 1.0]));
         let d = AnchorBase::LastVelocity.deviation(&t, &f);
-        for i in 0..FUTURE_STEPS {
-            assert!((d.points[i][0] + o[i][0] - t.points[i][0]).abs() < 1e-4);
-            assert!((d.points[i][1] + o[i][1] - t.points[i][1]).abs() < 1e-4);
+        for ((dev, off), truth) in d.points.iter().zip(&o).zip(&t.points) {
+            assert!((dev[0] + off[0] - truth[0]).abs() < 1e-4 && (dev[1] + off[1] - truth[1]).abs() < 1e-4);
         }
     }
 

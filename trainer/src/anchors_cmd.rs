@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use tiny_skia::{Color, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
-use air2::anchors::{ANCHORS_PER_TYPE, AnchorBase, AnchorSet, KMeansConfig, MaskedTrajectory, TypeAnchors, is_corrupt, kmeans};
+use air2::anchors::{
+    ANCHORS_PER_TYPE, AnchorBase, AnchorSet, KMeansConfig, MaskedTrajectory, TypeAnchors, is_corrupt, kmeans,
+};
 use air2::scene::AgentType;
 
 use crate::examples::Shard;
@@ -55,8 +57,12 @@ pub fn fit(shards: &[PathBuf], seed: u64, base: AnchorBase) -> anyhow::Result<(A
         heads.push(TypeAnchors::new(c.centroids)?);
     }
     let mut heads = heads.into_iter();
-    let set =
-        AnchorSet { vehicle: heads.next().unwrap(), pedestrian: heads.next().unwrap(), cyclist: heads.next().unwrap(), base };
+    let set = AnchorSet {
+        vehicle: heads.next().unwrap(),
+        pedestrian: heads.next().unwrap(),
+        cyclist: heads.next().unwrap(),
+        base,
+    };
     for t in AgentType::PREDICTED {
         if set.get(t).is_some_and(|h| h.count() == 0) {
             anyhow::bail!("no {} trajectories in the shards: cannot fit its anchors", t.name());

@@ -652,9 +652,9 @@ mod tests {
             assert!(o[79][0].abs() > 1.0, "the test features move the agent");
             for k in [0, 7, K - 1] {
                 for i in [0, 40, 79] {
-                    for a in 0..2 {
+                    for (a, offset) in o[i].iter().enumerate() {
                         let at = ((row * K + k) * FUTURE_STEPS + i) * 2 + a;
-                        assert!((with[at] - without[at] - o[i][a]).abs() < 1e-3, "row {row} mode {k} step {i}");
+                        assert!((with[at] - without[at] - offset).abs() < 1e-3, "row {row} mode {k} step {i}");
                     }
                 }
             }
