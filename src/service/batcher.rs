@@ -243,8 +243,13 @@ mod tests {
     }
 
     fn batcher(max: usize, delay: Duration) -> (Batcher, Arc<Mutex<Vec<usize>>>) {
+        batcher_with_work(max, delay, Duration::from_millis(20))
+    }
+
+    /// A batcher whose fake session takes `work` per call.
+    fn batcher_with_work(max: usize, delay: Duration, work: Duration) -> (Batcher, Arc<Mutex<Vec<usize>>>) {
         let calls = Arc::new(Mutex::new(Vec::new()));
-        let fake = Fake { calls: calls.clone(), delay: Duration::from_millis(20) };
+        let fake = Fake { calls: calls.clone(), delay: work };
         let b =
             Batcher::spawn("test", vec![Box::new(fake)], BatchPolicy { max_batch_size: max, max_batch_delay: delay });
         (b, calls)
@@ -256,11 +261,12 @@ mod tests {
 
     #[tokio::test]
     async fn concurrent_jobs_share_a_call_and_get_their_own_rows_back() {
-        let (b, calls) = batcher(8, Duration::from_millis(1));
         // The first job runs alone (nobody joined within 1 ms); the three
-        // queued while it runs form the next batch.
+        // queued while it runs (300 ms) form the next batch. The 50 ms gap
+        // leaves room for a loaded machine's late timers.
+        let (b, calls) = batcher_with_work(8, Duration::from_millis(1), Duration::from_millis(300));
         let first = b.submit(rows(&[1.0, 2.0]), None);
-        tokio::time::sleep(Duration::from_millis(5)).await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
         let pending: Vec<_> = (0..3).map(|i| b.submit(rows(&[10.0 + i as f32, 20.0 + i as f32]), None)).collect();
         assert_eq!(firsts(&first.await.unwrap()), [1.0, 2.0]);
         for (i, p) in pending.into_iter().enumerate() {
