@@ -99,6 +99,12 @@ pub fn load_scenes(path: impl AsRef<Path>) -> Result<Vec<Scene>, MetricsError> {
 
 /// The type order that picks a pair's breakdown (the official
 /// `GetObjectTypePriority`; `Other` covers the proto's unset type too).
+/// The object type a joint prediction is scored under: the pair's rarest
+/// type (cyclist, then pedestrian, then vehicle), as the official op does.
+pub fn pair_object_type(types: impl IntoIterator<Item = AgentType>) -> Option<AgentType> {
+    types.into_iter().max_by_key(|&t| type_priority(t))
+}
+
 fn type_priority(t: AgentType) -> u8 {
     match t {
         AgentType::Other => 1,
@@ -187,11 +193,8 @@ pub fn score(
         modes.resize_with(num_modes, || predictions::Mode { confidence: 0.0, ..last_mode.clone() });
 
         let tracks = ground_truth::tracks(scene);
-        let object_type = agents
-            .iter()
-            .map(|&a| scene.agents[a].agent_type)
-            .max_by_key(|&t| type_priority(t))
-            .expect("a pair has agents");
+        let object_type =
+            pair_object_type(agents.iter().map(|&a| scene.agents[a].agent_type)).expect("a pair has agents");
         let joint = JointPrediction { config, tracks: &tracks, agents, modes };
         for step in &config.step_configurations {
             let s = stats.entry((object_type, step.measurement_step)).or_default();

@@ -251,6 +251,31 @@ fn table(reports: &BTreeMap<String, MetricsReport>, order: &[String]) -> String 
     md
 }
 
+/// The same columns per object type (the mean over that type's horizons),
+/// with how many pairs of the type were scored: one row per method and type
+/// present.
+fn type_table(reports: &BTreeMap<String, MetricsReport>, order: &[String], pairs: &BTreeMap<String, usize>) -> String {
+    let mut md = String::from(
+        "| type (pairs) | method | mAP | soft mAP | minADE (m) | minFDE (m) | miss rate | overlap rate |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+    );
+    for (t, n) in pairs {
+        for name in order {
+            let Some(a) = reports[name].per_type_average_over_horizons.get(t) else { continue };
+            md += &format!(
+                "| {} ({n}) | `{name}` | {:.4} | {:.4} | {:.3} | {:.3} | {:.4} | {:.4} |\n",
+                t.trim_start_matches("TYPE_").to_lowercase(),
+                a.map,
+                a.soft_map,
+                a.min_ade,
+                a.min_fde,
+                a.miss_rate,
+                a.overlap_rate
+            );
+        }
+    }
+    md
+}
+
 pub struct EvalArgs {
     pub models: PathBuf,
     pub scenarios: PathBuf,
@@ -509,12 +534,20 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     // Beside the methods (a key no method has): what was used and skipped.
     metrics.insert("scenes".into(), serde_json::to_value(&tally)?);
     std::fs::write(args.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
+    // A pair counts for its rarest type, as the metric's breakdowns do.
+    let mut pairs: BTreeMap<String, usize> = BTreeMap::new();
+    for (c, _) in cases.iter().zip(&keep).filter(|(_, k)| **k) {
+        let t = air2::motion_metrics::pair_object_type(c.pair.map(|a| c.scene.agents[a].agent_type))
+            .expect("a pair has agents");
+        *pairs.entry(format!("TYPE_{}", t.name().to_uppercase())).or_default() += 1;
+    }
     let md = format!(
-        "Scenarios: `{}`; {}\nModels: `{}`.\n\n{}",
+        "Scenarios: `{}`; {}\nModels: `{}`.\n\n{}\nPer object type (mean over the 3, 5 and 8 s breakdowns):\n\n{}",
         args.scenarios.display(),
         tally.markdown(),
         args.models.display(),
-        table(&reports, &order)
+        table(&reports, &order),
+        type_table(&reports, &order, &pairs)
     );
     std::fs::write(args.out.join("metrics.md"), &md)?;
     print!("{md}");

@@ -50,4 +50,19 @@ fn eval_writes_scoreable_predictions_for_every_method() {
     for method in ["const_velocity", "marginal_product", "air2", "ensemble"] {
         assert!(md.contains(&format!("| `{method}` |")), "{md}");
     }
+    // The per-type table: a row per method and type present, with that
+    // type's mean over horizons from metrics.json.
+    let types = md.split("Per object type").nth(1).expect("a per-type table");
+    for (t, key) in [("vehicle", "TYPE_VEHICLE"), ("pedestrian", "TYPE_PEDESTRIAN"), ("cyclist", "TYPE_CYCLIST")] {
+        // Absent types are listed with -1 everywhere.
+        let Some(v) =
+            metrics["air2"]["per_type_average_over_horizons"].get(key).filter(|v| v["mAP"].as_f64() >= Some(0.0))
+        else {
+            assert!(!types.contains(&format!("| {t} (")), "{t} has no pairs: {types}");
+            continue;
+        };
+        let row = types.lines().find(|l| l.starts_with(&format!("| {t} (")) && l.contains("| `air2` |"));
+        let row = row.unwrap_or_else(|| panic!("no {t} row for air2: {types}"));
+        assert!(row.contains(&format!("| {:.4} |", v["mAP"].as_f64().unwrap())), "{row} vs {v}");
+    }
 }
