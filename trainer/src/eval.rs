@@ -23,7 +23,9 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 
 use air2::contract::{ModelKind, RasterMode};
-use air2::motion_metrics::{JointMode, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, score};
+use air2::motion_metrics::{
+    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, score,
+};
 use air2::proto::air2::v1 as api;
 use air2::runtime::SessionOptions;
 use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, SceneError, State};
@@ -242,13 +244,18 @@ fn table(reports: &BTreeMap<String, MetricsReport>, order: &[String]) -> String 
     );
     for name in order {
         let r = &reports[name];
-        let a = &r.average_over_present_breakdowns;
-        md += &format!(
-            "| `{name}` | {:.4} | {:.4} | {:.3} | {:.3} | {:.4} | {:.4} |\n",
-            r.map_averaged, a.soft_map, a.min_ade, a.min_fde, a.miss_rate, a.overlap_rate
-        );
+        md += &format!("| `{name}` | {} |\n", cells(r.map_averaged, &r.average_over_present_breakdowns));
     }
     md
+}
+
+/// The six metric columns of both tables: mAP (given, since the headline one
+/// is `mAP_averaged`), soft mAP, minADE, minFDE, miss and overlap rates.
+fn cells(map: f64, a: &MetricValues) -> String {
+    format!(
+        "{map:.4} | {:.4} | {:.3} | {:.3} | {:.4} | {:.4}",
+        a.soft_map, a.min_ade, a.min_fde, a.miss_rate, a.overlap_rate
+    )
 }
 
 /// The same columns per object type (the mean over that type's horizons),
@@ -262,14 +269,9 @@ fn type_table(reports: &BTreeMap<String, MetricsReport>, order: &[String], pairs
         for name in order {
             let Some(a) = reports[name].per_type_average_over_horizons.get(t) else { continue };
             md += &format!(
-                "| {} ({n}) | `{name}` | {:.4} | {:.4} | {:.3} | {:.3} | {:.4} | {:.4} |\n",
+                "| {} ({n}) | `{name}` | {} |\n",
                 t.trim_start_matches("TYPE_").to_lowercase(),
-                a.map,
-                a.soft_map,
-                a.min_ade,
-                a.min_fde,
-                a.miss_rate,
-                a.overlap_rate
+                cells(a.map, a)
             );
         }
     }
