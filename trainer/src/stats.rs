@@ -17,7 +17,10 @@
 //!   right when the heading changes by more than [`TURN_DEG`]; else changing
 //!   lanes when the 8 s position is 2.5–5 m to the side of the current
 //!   heading line with the heading back within [`LANE_CHANGE_HEADING_DEG`];
-//!   else straight (straight or a gentle curve).
+//!   else straight (straight or a gentle curve). Constant velocity's error:
+//!   the distance at 8 s from the current position plus velocity x 8 s;
+//!   progress over constant velocity's: the 8 s position along the current
+//!   heading over speed x 8 s, for agents moving at [`MOVING_MPS`] or more.
 //! - progress class: stand (< [`STAND_M`]), slow (< [`GO_M`]), go.
 //! - the view: the raster's rectangle (`RasterConfig::default()`: 44.8 m
 //!   behind, 134.4 m ahead, 44.8 m to each side of the agent, in its frame).
@@ -53,6 +56,8 @@ pub const OFF_MAP_M: f64 = 5.0;
 pub const DIFF_STEPS: usize = 5;
 /// Speed (m/s) below which an agent is stopped now.
 pub const STOPPED_NOW_MPS: f64 = 0.5;
+/// Speed (m/s) from which progress is compared with constant velocity's.
+pub const MOVING_MPS: f64 = 2.0;
 
 /// Progress over the 8 s.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -96,6 +101,11 @@ pub struct Outcome {
     pub heading_change_deg: f64,
     /// Where the agent is at 8 s, sideways of its current heading (m, left positive).
     pub lateral: f64,
+    /// Distance (m) at 8 s from where constant velocity puts the agent.
+    pub constant_velocity_error: f64,
+    /// Progress along the current heading at 8 s over constant velocity's
+    /// (speed x 8 s); only for agents moving at [`MOVING_MPS`] or more.
+    pub progress_over_constant_velocity: Option<f64>,
 }
 
 /// One predicted agent at the current time.
@@ -191,7 +201,20 @@ fn outcome(now: &State, then: &State) -> Option<Outcome> {
     } else {
         Manoeuvre::Straight
     };
-    Some(Outcome { displacement, progress: Progress::of(displacement), manoeuvre, heading_change_deg: dh, lateral: y })
+    let horizon = FUTURE_STEPS as f64 * STEP_SECONDS;
+    let cv = [now.x + f64::from(now.velocity_x) * horizon, now.y + f64::from(now.velocity_y) * horizon];
+    let constant_velocity_error = (then.x - cv[0]).hypot(then.y - cv[1]);
+    let speed = f64::from(now.speed());
+    let progress_over_constant_velocity = (speed >= MOVING_MPS).then(|| x / (speed * horizon));
+    Some(Outcome {
+        displacement,
+        progress: Progress::of(displacement),
+        manoeuvre,
+        heading_change_deg: dh,
+        lateral: y,
+        constant_velocity_error,
+        progress_over_constant_velocity,
+    })
 }
 
 /// What one predicted agent (valid now) does.
@@ -350,6 +373,9 @@ pub struct FileStats {
     /// Pair agents valid 8.0 s ahead (the outcome statistics are over these).
     pub with_8s_future: usize,
     pub displacement_8s_m: Option<Spread>,
+    pub constant_velocity_error_8s_m: Option<Spread>,
+    /// Over the pair agents moving at [`MOVING_MPS`] or more now.
+    pub progress_over_constant_velocity: Option<Spread>,
     pub standing_still: f64,
     pub turning_left: f64,
     pub turning_right: f64,
@@ -390,6 +416,8 @@ pub fn summarize(file: String, scenes: SceneTally, obs: &[SceneObs]) -> FileStat
         yaw_rate_abs_deg_s: spread(agents.iter().filter_map(|a| a.yaw_rate_deg)),
         with_8s_future: outcomes.len(),
         displacement_8s_m: spread(outcomes.iter().map(|o| o.displacement)),
+        constant_velocity_error_8s_m: spread(outcomes.iter().map(|o| o.constant_velocity_error)),
+        progress_over_constant_velocity: spread(outcomes.iter().filter_map(|o| o.progress_over_constant_velocity)),
         standing_still: manoeuvre(Manoeuvre::Standing),
         turning_left: manoeuvre(Manoeuvre::Left),
         turning_right: manoeuvre(Manoeuvre::Right),
@@ -454,6 +482,10 @@ pub fn table(stats: &[FileStats]) -> String {
     row("\\|yaw rate\\| now (0.5 s), deg/s", &|s| fmt_spread(&s.yaw_rate_abs_deg_s, 1));
     row("pair agents valid at 8 s", &|s| s.with_8s_future.to_string());
     row("8 s displacement, m", &|s| fmt_spread(&s.displacement_8s_m, 1));
+    row("constant velocity's error at 8 s, m", &|s| fmt_spread(&s.constant_velocity_error_8s_m, 1));
+    row("progress at 8 s / constant velocity's (moving ≥ 2 m/s now)", &|s| {
+        fmt_spread(&s.progress_over_constant_velocity, 2)
+    });
     row("standing still (8 s displacement < 1 m)", &|s| fmt_frac(s.standing_still));
     row("turning left (heading +30° or more)", &|s| fmt_frac(s.turning_left));
     row("turning right (heading −30° or more)", &|s| fmt_frac(s.turning_right));
@@ -648,6 +680,17 @@ mod tests {
         let o = a.outcome.unwrap();
         assert!((o.displacement - 80.0).abs() < 1e-3, "{o:?}");
         assert_eq!((o.manoeuvre, o.progress), (Manoeuvre::Straight, Progress::Go));
+        assert!(o.constant_velocity_error < 1e-3 && (o.progress_over_constant_velocity.unwrap() - 1.0).abs() < 1e-5);
+        assert_eq!(observe(&s, 2).outcome.unwrap().progress_over_constant_velocity, None, "standing: no ratio");
+        // Braking from 10 m/s at 2 m/s² now: stops after 25 m, where constant
+        // velocity says 80 m.
+        let braking = agent(4, AgentType::Vehicle, |s| {
+            let t = s.clamp(0.0, 5.0);
+            (10.0 * s.min(0.0) + 10.0 * t - t * t, 0.0, 0.0, 10.0 - 2.0 * t)
+        });
+        let o = observe(&scene(vec![braking], vec![]), 0).outcome.unwrap();
+        assert!((o.constant_velocity_error - 55.0).abs() < 1e-3, "{o:?}");
+        assert!((o.progress_over_constant_velocity.unwrap() - 25.0 / 80.0).abs() < 1e-5, "{o:?}");
         let b = observe(&s, 1);
         assert!((b.acceleration.unwrap() - 2.0).abs() < 1e-4, "{b:?}");
         let c = observe(&s, 2).outcome.unwrap();
