@@ -10,7 +10,8 @@
 //! Data flows one way: bytes ([`tfrecord`], [`proto`]) -> a validated
 //! [`scene::Scene`] -> images ([`raster`]) -> the network ([`runtime`]).
 //! Offline, [`motion_metrics`] scores joint predictions against recorded
-//! scenes with the official WOMD interaction metrics.
+//! scenes with the official WOMD interaction metrics, and [`picture`] draws
+//! a joint prediction over its scene for people to look at.
 
 pub mod anchors;
 pub mod cancel;
@@ -23,6 +24,7 @@ pub mod inference;
 pub mod loadtest;
 pub mod motion_metrics;
 pub mod onnx;
+pub mod picture;
 pub mod proto;
 pub mod raster;
 pub mod runtime;

@@ -17,6 +17,10 @@
 //!   returns a [`Report`]: printable as a table ([`std::fmt::Display`]) or as
 //!   one JSON object ([`Report::to_json`], fields documented on [`Report`]).
 //!
+//! `air2 predict` is a client of one request built the same way: it picks
+//! a scene and its agents, encodes the request with [`encode_request`] and
+//! sends it with [`predict_interaction`] over a channel from [`connect`].
+//!
 //! With [`RunConfig::timeline`] the report also has one [`Second`] per
 //! second of the run (outcomes and latencies of the requests answered in
 //! it), to tell a server that slowed for a moment from one that shed
@@ -55,7 +59,7 @@ use tonic::{Code, Status};
 
 use crate::proto::air2::v1 as api;
 use crate::proto::waymo::Scenario;
-use crate::scene::{Limits, Scene, womd_to_snapshot};
+use crate::scene::{Limits, Scene, SceneError, womd_to_snapshot};
 use crate::tfrecord::{TfRecordError, read_scenarios};
 
 /// Which RPC is loaded.
@@ -173,16 +177,25 @@ impl Workload {
 
 /// One scenario's request, encoded; `Err` says why it has none.
 fn request_of(s: &Scenario, options: RequestOptions) -> Result<Bytes, String> {
-    let limits = Limits::default();
-    let scene = Scene::from_womd(s, &limits, "scenario").map_err(|e| e.to_string())?;
+    let scene = Scene::from_womd(s, &Limits::default(), "scenario").map_err(|e| e.to_string())?;
     let pair = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest").map_err(|e| e.to_string())?;
     let agent_ids = pair.iter().map(|&i| scene.agents[i].id).collect::<Vec<_>>();
+    encode_request(s, &agent_ids, options).map_err(|e| e.to_string())
+}
+
+/// The request for `agent_ids` of scenario `s` (already resolved against
+/// its scene by the caller), in the form and for the method `options` say,
+/// encoded: what the load tester replays and `air2 predict` sends once. A
+/// snapshot is checked as the server will check it, so a request built here
+/// reaches the model.
+pub fn encode_request(s: &Scenario, agent_ids: &[i64], options: RequestOptions) -> Result<Bytes, SceneError> {
+    let agent_ids = agent_ids.to_vec();
     let scene = match options.form {
         SceneForm::Snapshot => {
-            let snapshot = womd_to_snapshot(s, "scenario").map_err(|e| e.to_string())?;
+            let snapshot = womd_to_snapshot(s, "scenario")?;
             // Refuse here what the server would refuse, so the load is made
             // of requests that reach the model.
-            Scene::from_snapshot(&snapshot, &limits, "snapshot").map_err(|e| e.to_string())?;
+            Scene::from_snapshot(&snapshot, &Limits::default(), "snapshot")?;
             api::scene_input::Scene::Snapshot(snapshot)
         }
         SceneForm::Womd => api::scene_input::Scene::WomdScenario(s.encode_to_vec()),
@@ -642,6 +655,16 @@ async fn call(mut grpc: tonic::client::Grpc<Channel>, method: Method, body: Byte
         }
     };
     result.map_err(|s| s.code())
+}
+
+/// Sends one encoded `PredictInteraction` request (see [`encode_request`])
+/// and returns the server's answer, or its status.
+pub async fn predict_interaction(channel: Channel, body: Bytes) -> Result<api::PredictInteractionResponse, Status> {
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.map_err(|e| Status::unavailable(error_chain(&e)))?;
+    let method = Method::Interaction;
+    let codec = PreEncoded::<api::PredictInteractionResponse>(PhantomData);
+    Ok(grpc.unary(tonic::Request::new(body), method.path(), codec).await?.into_inner())
 }
 
 /// Runs a load test of `workload` against the server behind `channel`.

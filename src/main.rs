@@ -2,7 +2,9 @@
 //! the container), `health` checks a running one (the container's
 //! HEALTHCHECK), `loadtest` replays recorded scenarios against a running
 //! server (see `air2::loadtest`), `render` draws the network's input images
-//! of a recorded scenario, for people to check the rasterizer's conventions.
+//! of a recorded scenario, for people to check the rasterizer's conventions,
+//! and `predict` asks a running server for one scene's joint modes and draws
+//! them (see `air2::picture`) with a table of the numbers.
 
 use std::path::PathBuf;
 
@@ -36,6 +38,10 @@ enum Command {
     /// Replay the objects_of_interest pairs of WOMD scenarios against a
     /// running server; report throughput, latency percentiles and errors.
     Loadtest(LoadtestArgs),
+    /// Ask a running server for the joint modes of one recorded scene; write
+    /// them as a PNG over the scene and print them as a table, with minADE
+    /// and minFDE against the logged future.
+    Predict(PredictArgs),
 }
 
 #[derive(clap::Args)]
@@ -167,6 +173,41 @@ struct LoadtestArgs {
     timeline: bool,
 }
 
+#[derive(clap::Args)]
+struct PredictArgs {
+    /// The server, HOST:PORT or http://HOST:PORT.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    addr: String,
+    /// TFRecord file of WOMD `Scenario`s (plain or GZIP).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Record index in the file [default: 0].
+    #[arg(long, conflicts_with = "scenario_id")]
+    index: Option<usize>,
+    /// Pick the record by its scenario id instead of its index.
+    #[arg(long)]
+    scenario_id: Option<String>,
+    /// The pair's agent ids, comma-separated; default: the scenario's
+    /// objects_of_interest, or where it names none the first two of its
+    /// tracks_to_predict (as `air2-train eval` picks them).
+    #[arg(long, value_delimiter = ',')]
+    agents: Vec<i64>,
+    /// Send the scene as its serialized WOMD Scenario instead of the native
+    /// snapshot.
+    #[arg(long)]
+    womd: bool,
+    /// Joint modes asked for, 1..64; 0 = the server's default (6). At most 9
+    /// are drawn; the table lists all.
+    #[arg(long, default_value_t = 0)]
+    num_modes: u32,
+    /// The picture to write (PNG).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 30.0)]
+    timeout: f64,
+}
+
 fn main() -> anyhow::Result<()> {
     let command =
         Cli::parse().command.unwrap_or(Command::Serve(ServeArgs { config: None, addr: None, metrics_addr: None }));
@@ -181,6 +222,7 @@ fn main() -> anyhow::Result<()> {
             init_logging(&LoggingConfig::default());
             render(args)
         }
+        Command::Predict(args) => predict(args),
     }
 }
 
@@ -333,4 +375,179 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
         println!("{}", path.display());
     }
     Ok(())
+}
+
+/// The record `air2 predict` asked for: by --scenario-id, or by --index.
+fn find_record(args: &PredictArgs) -> anyhow::Result<(usize, Vec<u8>)> {
+    use prost::Message;
+    let file = args.scenario.display();
+    let records = RecordReader::open(&args.scenario).with_context(|| format!("--scenario {file}"))?;
+    let mut count = 0;
+    for (i, record) in records.enumerate() {
+        let record = record.with_context(|| format!("--scenario {file}: reading record {i}"))?;
+        count = i + 1;
+        match &args.scenario_id {
+            Some(id) => {
+                let found = air2::proto::waymo::Scenario::decode(&record[..]).ok().and_then(|s| s.scenario_id);
+                if found.as_ref() == Some(id) {
+                    return Ok((i, record));
+                }
+            }
+            None if i == args.index.unwrap_or(0) => return Ok((i, record)),
+            None => {}
+        }
+    }
+    match &args.scenario_id {
+        Some(id) => bail!("--scenario-id {id}: no scenario with that id among the {count} records of {file}"),
+        None => bail!("--index {}: {file} has {count} records (0..{count})", args.index.unwrap_or(0)),
+    }
+}
+
+fn predict(args: PredictArgs) -> anyhow::Result<()> {
+    use air2::loadtest::{Method, RequestOptions, SceneForm};
+    use air2::motion_metrics::{JointMode, ScenarioPrediction};
+    use prost::Message;
+    if args.num_modes > 64 {
+        bail!("--num-modes {}: at most 64 joint modes", args.num_modes);
+    }
+    let timeout = std::time::Duration::try_from_secs_f64(args.timeout)
+        .ok()
+        .filter(|t| !t.is_zero())
+        .with_context(|| format!("--timeout {}: not a positive number of seconds", args.timeout))?;
+    // Before the request, not after: a typo in --out should not cost a call.
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty() && !d.is_dir()) {
+        bail!("--out {}: {} is not a directory", args.out.display(), dir.display());
+    }
+    let (index, record) = find_record(&args)?;
+    let file = args.scenario.display();
+    let scenario = air2::proto::waymo::Scenario::decode(&record[..])
+        .with_context(|| format!("--scenario {file}: record {index} is not a WOMD Scenario"))?;
+    let scene = Scene::from_womd(&scenario, &Limits::default(), "scenario")
+        .with_context(|| format!("--scenario {file}: record {index} is not a valid scene"))?;
+    let pair = if args.agents.is_empty() {
+        scene.interacting_pair().context("the scenario names no predictable pair: name one with --agents A,B")?
+    } else {
+        scene.resolve_pair(&args.agents, "--agents")?
+    };
+    let ids = pair.map(|a| scene.agents[a].id);
+    let options = RequestOptions {
+        method: Method::Interaction,
+        form: if args.womd { SceneForm::Womd } else { SceneForm::Snapshot },
+        num_modes: args.num_modes,
+    };
+    let body = air2::loadtest::encode_request(&scenario, &ids, options)
+        .with_context(|| format!("--scenario {file}: record {index} cannot be sent"))?;
+
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let response = runtime.block_on(async {
+        let channel = air2::loadtest::connect(&args.addr)
+            .await
+            .map_err(|e| anyhow::anyhow!("--addr: {e} (is `air2 serve` running there?)"))?;
+        match tokio::time::timeout(timeout, air2::loadtest::predict_interaction(channel, body)).await {
+            Ok(Ok(r)) => Ok(r),
+            Ok(Err(s)) => Err(anyhow::anyhow!(
+                "the server at --addr {} refused the request: {}: {}",
+                args.addr,
+                air2::loadtest::code_name(s.code()),
+                s.message()
+            )),
+            Err(_) => Err(anyhow::anyhow!("--addr {}: no answer within --timeout {} s", args.addr, args.timeout)),
+        }
+    })?;
+
+    let prediction = ScenarioPrediction {
+        scenario_id: scene.scenario_id.clone(),
+        object_ids: response.agent_ids.clone(),
+        modes: response
+            .modes
+            .iter()
+            .map(|m| JointMode {
+                confidence: f64::from(m.confidence),
+                trajectories: m.trajectories.iter().map(|t| t.points.iter().map(|p| [p.x, p.y]).collect()).collect(),
+            })
+            .collect(),
+    };
+    let picture = air2::picture::draw(&scene, &prediction, &air2::picture::PictureConfig::default())
+        .context("the server's answer cannot be drawn")?;
+    std::fs::write(&args.out, picture.to_png()).with_context(|| format!("--out {}: writing", args.out.display()))?;
+
+    let model = response.model.as_ref().map_or_else(String::new, |m| format!("; model {} {}", m.name, m.version));
+    let form = if args.womd { "WOMD scenario" } else { "snapshot" };
+    println!("scenario {} (record {index} of {file}), sent as a {form}{model}", scene.scenario_id);
+    let agent = |id: i64| scene.agent_index(id).map_or("?", |a| scene.agents[a].agent_type.name());
+    println!(
+        "agents {} ({}) and {} ({}); {} joint modes",
+        ids[0],
+        agent(ids[0]),
+        ids[1],
+        agent(ids[1]),
+        prediction.modes.len()
+    );
+    print_modes(&scene, &prediction, picture.modes_drawn);
+    println!(
+        "picture: {} ({}x{} px, {:.3} m/px, north up, {} modes drawn)",
+        args.out.display(),
+        picture.image.width(),
+        picture.image.height(),
+        picture.frame.metres_per_pixel,
+        picture.modes_drawn
+    );
+    Ok(())
+}
+
+/// `air2 predict`'s table: per mode its colour in the picture, confidence,
+/// endpoints and joint ADE / FDE against the logged future, then the
+/// scene's minADE / minFDE per horizon, all by the metric's own per-scene
+/// function (`scene_displacements`).
+fn print_modes(scene: &Scene, prediction: &air2::motion_metrics::ScenarioPrediction, drawn: usize) {
+    use air2::motion_metrics::{JointMode, MetricsConfig, scene_displacements};
+    // The metric's numbers: per mode over every mode returned, the minimum
+    // over the first `max_predictions` (6) as the WOMD joint metric takes it.
+    let metric = MetricsConfig::default();
+    let all = MetricsConfig { max_predictions: prediction.modes.len().max(1), ..MetricsConfig::default() };
+    let per_mode = scene_displacements(scene, prediction, &all);
+    let scored = scene_displacements(scene, prediction, &metric);
+
+    let end = |m: &JointMode, n: usize| {
+        m.trajectories[n].last().map_or_else(|| "-".to_string(), |p| format!("({:.2}, {:.2})", p[0], p[1]))
+    };
+    // Per mode at the longest horizon the logged future reaches (real
+    // tracks often end before 8 s).
+    let last = per_mode.as_ref().ok().and_then(|d| d.iter().rev().find(|h| h.min_fde().is_some()));
+    let metres = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
+    let at = last.map_or_else(String::new, |h| format!(" {} s", h.horizon_s));
+    println!(
+        "{:>4} {:<7} {:>10}  {:<24} {:<24} {:>10} {:>10}",
+        "mode",
+        "colour",
+        "confidence",
+        format!("end of {} (m)", prediction.object_ids[0]),
+        format!("end of {} (m)", prediction.object_ids[1]),
+        format!("ADE{at}"),
+        format!("FDE{at}")
+    );
+    for (k, m) in prediction.modes.iter().enumerate() {
+        let colour = if k < drawn { air2::picture::mode_colour_name(k) } else { "-" };
+        println!(
+            "{k:>4} {colour:<7} {:>10.4}  {:<24} {:<24} {:>10} {:>10}",
+            m.confidence,
+            end(m, 0),
+            end(m, 1),
+            metres(last.and_then(|d| d.ade[k])),
+            metres(last.and_then(|d| d.fde[k]))
+        );
+    }
+    match &scored {
+        Ok(horizons) => {
+            for h in horizons {
+                println!("{:>2} s: minADE {}, minFDE {}", h.horizon_s, metres(h.min_ade()), metres(h.min_fde()));
+            }
+            println!(
+                "(metres; the best of the first {} modes, each mode's error the mean over the pair, as the WOMD \
+                 joint metric; minFDE is - where the logged future is invalid at that horizon)",
+                metric.max_predictions
+            );
+        }
+        Err(e) => println!("no minADE / minFDE: {e}"),
+    }
 }

@@ -312,6 +312,12 @@ pub struct Raster {
 }
 
 impl Raster {
+    /// Wraps a finished drawing of another module (`crate::picture`); it
+    /// must be opaque, as every `Raster` is.
+    pub(crate) fn from_pixmap(pixmap: Pixmap) -> Raster {
+        Raster { pixmap }
+    }
+
     pub fn width(&self) -> u32 {
         self.pixmap.width()
     }

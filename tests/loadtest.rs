@@ -528,3 +528,73 @@ fn cli_errors_are_clear() {
     let err = run(&["--scenarios", FIXTURE, "--duration=-1"]);
     assert!(err.contains("--duration"), "{err}");
 }
+
+/// `air2 predict` is a client of one request built as the load tester
+/// builds them: against the fake it sends the record's pair once and
+/// writes the answer as a picture and a table.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn predict_draws_the_answer_and_prints_its_table() {
+    let fake = Fake::new(DELAY);
+    let addr = serve(fake.clone()).to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("answer.png");
+    let args: Vec<String> =
+        ["predict", "--addr", &addr, "--scenario", FIXTURE, "--index", "1", "--out", png.to_str().unwrap()]
+            .map(String::from)
+            .to_vec();
+    let o = tokio::task::spawn_blocking(move || air2(&args)).await.unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8(o.stdout).unwrap();
+    println!("{out}"); // shown with --nocapture
+    for want in ["(record 1 of ", "sent as a snapshot; model fake 0", "6 joint modes", "   0 blue", "   5 brown"] {
+        assert!(out.contains(want), "{want:?} not in\n{out}");
+    }
+    // The fixture's tracks are 9.1 s long: every horizon is measured.
+    for want in [" 3 s: minADE ", " 5 s: minADE ", " 8 s: minADE ", "picture: "] {
+        assert!(out.lines().any(|l| l.starts_with(want) && !l.contains(" -")), "{want:?} measured in\n{out}");
+    }
+    let picture = tiny_skia::Pixmap::load_png(&png).unwrap();
+    assert_eq!((picture.width(), picture.height()), (800, 800));
+
+    let pair: Vec<i64> =
+        read_scenarios(FIXTURE).unwrap()[1].objects_of_interest.iter().map(|&i| i64::from(i)).collect();
+    assert_eq!(*fake.seen.lock().unwrap(), [(pair, false)], "one snapshot request for the record's pair");
+}
+
+#[test]
+fn predict_errors_name_the_flag() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("p.png");
+    let run = |extra: &[&str]| {
+        let mut v: Vec<String> = ["predict", "--addr", &addr, "--scenario", FIXTURE].map(String::from).to_vec();
+        if !extra.contains(&"--out") {
+            v.extend(["--out".to_string(), png.display().to_string()]);
+        }
+        v.extend(extra.iter().map(|s| s.to_string()));
+        let o = air2(&v);
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let records = read_scenarios(FIXTURE).unwrap().len();
+    let err = run(&["--index", "99"]);
+    assert!(err.contains(&format!("--index 99: {FIXTURE} has {records} records")), "{err}");
+    let err = run(&["--scenario-id", "nope"]);
+    assert!(err.contains("--scenario-id nope: no scenario with that id"), "{err}");
+    let err = run(&["--agents", "424242,1"]);
+    assert!(err.contains("--agents[0]: no agent with id 424242"), "{err}");
+    let err = run(&["--agents", "7"]);
+    assert!(err.contains("--agents: must name exactly 2 agents"), "{err}");
+    let err = run(&["--num-modes", "65"]);
+    assert!(err.contains("--num-modes 65"), "{err}");
+    let err = run(&["--index", "1", "--scenario-id", "x"]);
+    assert!(err.contains("cannot be used with"), "{err}");
+    let err = run(&["--out", "/nonexistent/p.png"]);
+    assert!(err.contains("--out /nonexistent/p.png: /nonexistent is not a directory"), "{err}");
+    // Nothing listens there: the scene is fine, the server is not.
+    let err = run(&[]);
+    assert!(err.contains("--addr") && err.contains(&format!("cannot connect to {addr}")), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!png.exists(), "no picture without an answer");
+}

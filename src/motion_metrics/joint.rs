@@ -35,7 +35,7 @@ pub(crate) struct PrecisionSamples {
 
 impl JointPrediction<'_> {
     /// The modes that count: the first `max_predictions`, in the given order.
-    fn counted(&self) -> &[Mode] {
+    pub fn counted(&self) -> &[Mode] {
         &self.modes[..self.modes.len().min(self.config.max_predictions)]
     }
 
@@ -59,17 +59,18 @@ impl JointPrediction<'_> {
         (count > 0).then(|| total / count as f64)
     }
 
+    /// The joint ADE (`final_only` false) or FDE of one mode: the mean over
+    /// the agents; `None` when it is not measurable for every agent.
+    pub fn mode_displacement(&self, mode: &Mode, last: usize, final_only: bool) -> Option<f64> {
+        let per_agent: Option<Vec<f64>> =
+            (0..self.agents.len()).map(|n| self.agent_displacement(mode, n, last, final_only)).collect();
+        per_agent.map(|v| v.iter().sum::<f64>() / v.len() as f64)
+    }
+
     /// minADE (`final_only` false) or minFDE over the counted modes; `None`
     /// when no mode is measurable for every agent.
     pub fn min_displacement(&self, last: usize, final_only: bool) -> Option<f64> {
-        self.counted()
-            .iter()
-            .filter_map(|mode| {
-                let per_agent: Option<Vec<f64>> =
-                    (0..self.agents.len()).map(|n| self.agent_displacement(mode, n, last, final_only)).collect();
-                per_agent.map(|v| v.iter().sum::<f64>() / v.len() as f64)
-            })
-            .min_by(f64::total_cmp)
+        self.counted().iter().filter_map(|mode| self.mode_displacement(mode, last, final_only)).min_by(f64::total_cmp)
     }
 
     /// Whether every agent of the mode is within the speed-scaled lateral and

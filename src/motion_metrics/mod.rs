@@ -247,6 +247,67 @@ pub fn score(
     Ok(MetricsReport::new(breakdowns, &horizons, config.to_text(), inputs))
 }
 
+/// One scene's displacement errors at one measurement step, mode by mode:
+/// what [`score`] averages over scenes as minADE and minFDE.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneDisplacements {
+    pub measurement_step: usize,
+    /// Seconds ahead (3, 5, 8 by default).
+    pub horizon_s: f64,
+    /// Per counted mode (the first `max_predictions`, in the given order):
+    /// the mean over the pair of each agent's average displacement up to
+    /// the step; `None` where a ground-truth step is invalid for an agent.
+    pub ade: Vec<Option<f64>>,
+    /// The same for each agent's final displacement, at the step.
+    pub fde: Vec<Option<f64>>,
+}
+
+impl SceneDisplacements {
+    /// This scene's minADE: the best measurable mode's, `None` when no mode
+    /// is measurable (the scene is then not counted in the mean).
+    pub fn min_ade(&self) -> Option<f64> {
+        self.ade.iter().flatten().copied().min_by(f64::total_cmp)
+    }
+
+    /// This scene's minFDE, as [`SceneDisplacements::min_ade`].
+    pub fn min_fde(&self) -> Option<f64> {
+        self.fde.iter().flatten().copied().min_by(f64::total_cmp)
+    }
+}
+
+/// The displacement errors [`score`] computes for one scene's prediction,
+/// one entry per step configuration, with the same checks and the same
+/// arithmetic (float32 inputs, 2 Hz steps, joint modes averaged over the
+/// pair): the per-scene number behind minADE and minFDE, for tools that
+/// explain a score scene by scene (`air2 predict`, `air2-train eval --png`).
+pub fn scene_displacements(
+    scene: &Scene,
+    prediction: &ScenarioPrediction,
+    config: &MetricsConfig,
+) -> Result<Vec<SceneDisplacements>, MetricsError> {
+    config.validate()?;
+    let agents = resolve_agents(scene, prediction, 0, config)?;
+    let modes = prediction.modes(0, config)?;
+    let tracks = ground_truth::tracks(scene);
+    let joint = JointPrediction { config, tracks: &tracks, agents, modes };
+    Ok(config
+        .step_configurations
+        .iter()
+        .map(|step| {
+            let last = step.measurement_step;
+            let per_mode = |final_only| {
+                joint.counted().iter().map(|m| joint.mode_displacement(m, last, final_only)).collect::<Vec<_>>()
+            };
+            SceneDisplacements {
+                measurement_step: last,
+                horizon_s: config.horizon_s(last),
+                ade: per_mode(false),
+                fde: per_mode(true),
+            }
+        })
+        .collect())
+}
+
 /// The op's outputs for one breakdown: float32 values (widened back), so
 /// that the report holds what the official op would print.
 fn summarize(s: &Stats) -> (MetricValues, BTreeMap<String, f64>) {

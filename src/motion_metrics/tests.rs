@@ -185,3 +185,34 @@ fn errors_name_what_is_wrong() {
 
     assert!(Predictions::from_json("{\"scenarios\": [{}]}").unwrap_err().to_string().starts_with("predictions:"));
 }
+
+#[test]
+fn scene_displacements_are_what_score_averages() {
+    let scenes = scenes();
+    let config = MetricsConfig::default();
+    // Agent 0 off by 3 m, 1 m and 6 m sideways in three modes; agent 1 exact:
+    // joint FDE is the mean over the pair, so 1.5, 0.5 and 3 m; the best is
+    // 0.5 m at every horizon (a constant offset), and ADE equals FDE.
+    let p = entry(&scenes[0], &[(3.0, 0.5), (1.0, 0.2), (6.0, 0.3)]);
+    let d = scene_displacements(&scenes[0], &p, &config).unwrap();
+    assert_eq!(d.iter().map(|d| d.horizon_s).collect::<Vec<_>>(), [3.0, 5.0, 8.0]);
+    for h in &d {
+        assert_eq!(h.fde, [Some(1.5), Some(0.5), Some(3.0)], "{}", h.horizon_s);
+        assert_eq!(h.ade, h.fde);
+        assert_eq!((h.min_ade(), h.min_fde()), (Some(0.5), Some(0.5)));
+    }
+    // One scene scored: its breakdown's minFDE is this scene's.
+    let r = score(&scenes, &Predictions { scenarios: vec![p.clone()] }, &config).unwrap();
+    assert_eq!(breakdown(&r, "TYPE_VEHICLE_15").metrics.min_fde, d[2].min_fde().unwrap());
+
+    // An invalid ground truth at 8 s makes no mode measurable there.
+    let mut s = scenes[0].clone();
+    s.agents[1].states[90].valid = false;
+    let d = scene_displacements(&s, &p, &config).unwrap();
+    assert_eq!((d[2].fde.clone(), d[2].min_fde()), (vec![None; 3], None));
+    assert_eq!(d[0].min_fde(), Some(0.5));
+
+    // Only the first max_predictions modes count, as in the mean.
+    let few = MetricsConfig { max_predictions: 1, ..MetricsConfig::default() };
+    assert_eq!(scene_displacements(&scenes[0], &p, &few).unwrap()[2].min_fde(), Some(1.5));
+}

@@ -434,6 +434,24 @@ impl Scene {
         let v = self.resolve_targets(ids, field)?;
         Ok([v[0], v[1]])
     }
+
+    /// The pair a recorded scene is about, for the tools that pick it
+    /// themselves (`air2 predict` without `--agents`, the trainer's `eval`
+    /// and `stats`): its `objects_of_interest`, or where it names none (as
+    /// WOMD's non-interactive scenes), the first two of its
+    /// `tracks_to_predict`; resolved by [`Scene::resolve_pair`].
+    pub fn interacting_pair(&self) -> Result<[usize; 2], SceneError> {
+        if !self.objects_of_interest.is_empty() {
+            return self.resolve_pair(&self.objects_of_interest, "objects_of_interest");
+        }
+        if self.tracks_to_predict.len() < 2 {
+            return Err(SceneError::invalid(
+                "objects_of_interest",
+                format!("is empty, and tracks_to_predict names {} agent(s): no pair", self.tracks_to_predict.len()),
+            ));
+        }
+        self.resolve_pair(&self.tracks_to_predict[..2], "tracks_to_predict")
+    }
 }
 
 /// Wraps an angle to (-pi, pi].

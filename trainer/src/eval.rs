@@ -15,6 +15,9 @@
 //!   `air2_green` / `air2_rerasterized` when models of both modes are given;
 //! - `ensemble`: every AIR² model of `air2`'s raster mode averaged, when
 //!   there are several.
+//!
+//! With `--png DIR`, the scenes where `air2` does worst against
+//! `const_velocity` are also drawn (see [`worst_pictures`]).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -24,7 +27,7 @@ use anyhow::{Context, bail};
 
 use air2::contract::{ModelKind, RasterMode};
 use air2::motion_metrics::{
-    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, score,
+    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, scene_displacements, score,
 };
 use air2::proto::air2::v1 as api;
 use air2::runtime::SessionOptions;
@@ -283,6 +286,10 @@ pub struct EvalArgs {
     pub scenarios: PathBuf,
     pub out: PathBuf,
     pub concurrency: usize,
+    /// Where to draw the scenes AIR² does worst on against constant
+    /// velocity ([`worst_pictures`]), and how many.
+    pub png: Option<PathBuf>,
+    pub worst: usize,
 }
 
 /// A scene a command could not use, and why.
@@ -393,22 +400,12 @@ pub(crate) fn read_scenes(
     Ok(())
 }
 
-/// The pair every command predicts, scores or describes: the scene's
-/// `objects_of_interest`, or where it names none, the first two of its
-/// `tracks_to_predict`; resolved by `Scene::resolve_pair`, the server's
-/// rule (two distinct predictable agents, valid now, no physically
-/// impossible state in their history).
+/// The pair every command predicts, scores or describes:
+/// `Scene::interacting_pair` (the scene's `objects_of_interest`, or where it
+/// names none, the first two of its `tracks_to_predict`), the rule
+/// `air2 predict` applies too, so both speak of the same pair.
 pub(crate) fn resolve_eval_pair(scene: &Scene) -> Result<[usize; 2], SceneError> {
-    if !scene.objects_of_interest.is_empty() {
-        return scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest");
-    }
-    if scene.tracks_to_predict.len() < 2 {
-        return Err(SceneError::invalid(
-            "objects_of_interest",
-            format!("is empty, and tracks_to_predict names {} agent(s): no pair", scene.tracks_to_predict.len()),
-        ));
-    }
-    scene.resolve_pair(&scene.tracks_to_predict[..2], "tracks_to_predict")
+    scene.interacting_pair()
 }
 
 /// Why the official metrics could not score a prediction of this pair, if
@@ -471,7 +468,85 @@ pub(crate) fn eval_config(concurrency: usize, scenes: usize) -> Config {
     cfg
 }
 
+/// `eval --png DIR --worst N`: the N scenes where AIR² does worst against
+/// constant velocity, ranked by the scene's joint minFDE of `air2` minus
+/// that of `const_velocity`, each the number the metric averages for that
+/// scene (`motion_metrics::scene_displacements`: per mode the mean of the
+/// pair's final displacements, the best of the first 6 modes), at 8 s, or
+/// for a scene whose logged future ends earlier (real tracks do; the metric
+/// does not measure it at 8 s) at the longest horizon it reaches, named in
+/// the table. Each is drawn with AIR²'s modes by `air2::picture`, as `air2
+/// predict` draws them, into DIR/<rank>-<scenario_id>.png, and listed in
+/// DIR/worst.md. A scene measurable at no horizon is not ranked.
+fn worst_pictures(
+    dir: &Path,
+    worst: usize,
+    kept: &[&Case],
+    air2: &Predictions,
+    cv: &Predictions,
+    config: &MetricsConfig,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // Per horizon (3, 5, 8 s) the scene's minFDE; which horizons are
+    // measurable depends on the logged future only, so both methods have
+    // the same ones.
+    let min_fde = |c: &Case, p: &ScenarioPrediction| -> anyhow::Result<Vec<(f64, Option<f64>)>> {
+        let d = scene_displacements(&c.scene, p, config).with_context(|| format!("scenario {}", c.id))?;
+        Ok(d.iter().map(|h| (h.horizon_s, h.min_fde())).collect())
+    };
+    let mut rows = Vec::new();
+    let (mut short, mut unmeasured) = (0, 0);
+    for ((c, a), v) in kept.iter().zip(&air2.scenarios).zip(&cv.scenarios) {
+        let both = min_fde(c, a)?.into_iter().zip(min_fde(c, v)?).rev();
+        let longest = both.enumerate().find_map(|(i, ((h, fa), (_, fv)))| Some((i, h, fa?, fv?)));
+        match longest {
+            Some((i, h, fa, fv)) => {
+                short += usize::from(i > 0);
+                rows.push((fa - fv, h, fa, fv, *c, a));
+            }
+            None => unmeasured += 1,
+        }
+    }
+    let ranked = rows.len();
+    // Worst first; ties in scenario order (the sort is stable).
+    rows.sort_by(|x, y| x.0.total_cmp(&y.0).reverse());
+    rows.truncate(worst);
+    let mut md = format!(
+        "The {} scenes of `{}` where AIR² (`air2`) does worst against constant velocity, by the scene's joint \
+         minFDE (best of the first {} modes, each mode's final displacement averaged over the pair, as the \
+         metric) minus constant velocity's, at 8 s or, where the logged future ends earlier, at the longest \
+         horizon it reaches. {ranked} scenes ranked ({short} at a shorter horizon), {unmeasured} with no \
+         measurable horizon not ranked. Pictures: AIR²'s modes over the scene (see docs/predict.md).\n\n\
+         | rank | scenario | record | horizon (s) | AIR² minFDE (m) | CV minFDE (m) | AIR² − CV (m) | picture |\n\
+         | ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |\n",
+        rows.len(),
+        kept.first().map_or_else(String::new, |c| c.file.display().to_string()),
+        config.max_predictions,
+    );
+    let digits = rows.len().to_string().len();
+    for (rank, (diff, horizon, fa, fv, c, p)) in rows.iter().enumerate() {
+        let id: String = c.id.chars().map(|ch| if ch.is_ascii_alphanumeric() { ch } else { '_' }).collect();
+        let name = format!("{:0digits$}-{id}.png", rank + 1);
+        let picture = air2::picture::draw(&c.scene, p, &air2::picture::PictureConfig::default())
+            .with_context(|| format!("drawing scenario {}", c.id))?;
+        let path = dir.join(&name);
+        std::fs::write(&path, picture.to_png()).with_context(|| format!("writing {}", path.display()))?;
+        md += &format!(
+            "| {} | `{}` | {} | {horizon} | {fa:.3} | {fv:.3} | {diff:+.3} | [{name}]({name}) |\n",
+            rank + 1,
+            c.id,
+            c.index
+        );
+    }
+    std::fs::write(dir.join("worst.md"), &md).with_context(|| format!("writing {}", dir.display()))?;
+    println!("\nWorst against constant velocity: {} pictures and worst.md in {}", rows.len(), dir.display());
+    Ok(())
+}
+
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    if args.png.is_some() && args.worst == 0 {
+        bail!("--worst 0: draw at least one scene");
+    }
     let (air, joint_models) = models(&args.models)?;
     let (cases, mut tally) = load_cases(&args.scenarios)?;
     tracing::info!(scenarios = cases.len(), skipped = tally.skipped, "evaluating");
@@ -553,5 +628,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     );
     std::fs::write(args.out.join("metrics.md"), &md)?;
     print!("{md}");
+    if let Some(dir) = &args.png {
+        let kept: Vec<&Case> = cases.iter().zip(&keep).filter(|(_, k)| **k).map(|(c, _)| c).collect();
+        let method = |name: &str| &all.iter().find(|(n, _)| n == name).expect("every run is scored").1;
+        worst_pictures(dir, args.worst, &kept, method("air2"), method("const_velocity"), &config)?;
+    }
     Ok(())
 }

@@ -126,6 +126,14 @@ enum Command {
         /// Requests in flight at once (default: 2 per core).
         #[arg(long)]
         concurrency: Option<usize>,
+        /// Also draw the scenes where AIR² does worst against constant
+        /// velocity (by the scene's minFDE at 8 s, AIR²'s minus CV's) as
+        /// DIR/<rank>-<scenario_id>.png, with a table in DIR/worst.md.
+        #[arg(long, value_name = "DIR")]
+        png: Option<PathBuf>,
+        /// How many scenes --png draws.
+        #[arg(long, default_value_t = 8, requires = "png")]
+        worst: usize,
     },
     /// Fit an AIR² model's joint decoding (softmax temperature, collision
     /// penalty) on validation scenes by mAP, through the server's pipeline;
@@ -275,12 +283,16 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Export { run, out } => train::export_run(&run, &out),
-        Command::Eval { input: ModelsOnScenes { models, scenarios }, out, concurrency } => eval::run(&eval::EvalArgs {
-            models,
-            scenarios,
-            out,
-            concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
-        }),
+        Command::Eval { input: ModelsOnScenes { models, scenarios }, out, concurrency, png, worst } => {
+            eval::run(&eval::EvalArgs {
+                models,
+                scenarios,
+                out,
+                concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
+                png,
+                worst,
+            })
+        }
         Command::Calibrate {
             input: ModelsOnScenes { models, scenarios },
             out,

@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use air2::motion_metrics::{MetricsConfig, Predictions, load_scenes, score};
+use air2::motion_metrics::{MetricsConfig, Predictions, load_scenes, scene_displacements, score};
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/intersections.tfrecord");
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
@@ -18,11 +18,14 @@ fn eval_writes_scoreable_predictions_for_every_method() {
     std::fs::copy(format!("{MODELS}/air2.onnx"), models.join("air2-a.onnx")).unwrap();
     std::fs::copy(format!("{MODELS}/air2.onnx"), models.join("air2-b.onnx")).unwrap();
     let out = dir.path().join("eval");
+    let png = dir.path().join("worst");
     let o = Command::new(env!("CARGO_BIN_EXE_air2-train"))
-        .args(["eval", "--scenarios", FIXTURE, "--concurrency", "2", "--models"])
+        .args(["eval", "--scenarios", FIXTURE, "--concurrency", "2", "--worst", "1", "--models"])
         .arg(&models)
         .arg("--out")
         .arg(&out)
+        .arg("--png")
+        .arg(&png)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -46,6 +49,7 @@ fn eval_writes_scoreable_predictions_for_every_method() {
         let (x, y) = (&a["average_over_present_breakdowns"][k], &e["average_over_present_breakdowns"][k]);
         assert!((x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-6, "{k}: an ensemble of one model twice");
     }
+    worst_is_the_scene_air2_loses_most_on(&png, &out, &scenes);
     let md = std::fs::read_to_string(out.join("metrics.md")).unwrap();
     for method in ["const_velocity", "marginal_product", "air2", "ensemble"] {
         assert!(md.contains(&format!("| `{method}` |")), "{md}");
@@ -65,4 +69,35 @@ fn eval_writes_scoreable_predictions_for_every_method() {
         let row = row.unwrap_or_else(|| panic!("no {t} row for air2: {types}"));
         assert!(row.contains(&format!("| {:.4} |", v["mAP"].as_f64().unwrap())), "{row} vs {v}");
     }
+}
+
+/// `--png DIR --worst 1`: DIR/worst.md names the scene with the largest
+/// per-scene minFDE at 8 s of `air2` minus `const_velocity`, recomputed here
+/// from the predictions files by the metric's own per-scene function, and
+/// its picture is there.
+fn worst_is_the_scene_air2_loses_most_on(png: &std::path::Path, out: &std::path::Path, scenes: &[air2::scene::Scene]) {
+    let config = MetricsConfig::default();
+    let fde = |method: &str| -> Vec<(String, f64)> {
+        let p = Predictions::load(out.join(format!("{method}.predictions.json"))).unwrap();
+        p.scenarios
+            .iter()
+            .map(|s| {
+                let scene = scenes.iter().find(|c| c.scenario_id == s.scenario_id).unwrap();
+                let d = scene_displacements(scene, s, &config).unwrap();
+                (s.scenario_id.clone(), d[2].min_fde().expect("the fixture's tracks reach 8 s"))
+            })
+            .collect()
+    };
+    let (air2, cv) = (fde("air2"), fde("const_velocity"));
+    let worst = air2.iter().zip(&cv).max_by(|a, b| (a.0.1 - a.1.1).total_cmp(&(b.0.1 - b.1.1))).unwrap();
+    let md = std::fs::read_to_string(png.join("worst.md")).unwrap();
+    let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| 1 ") || l.starts_with("| 2 ")).collect();
+    assert_eq!(rows.len(), 1, "--worst 1: one row\n{md}");
+    let ((id, fa), (_, fv)) = worst;
+    let want = format!("| 1 | `{id}` |");
+    assert!(rows[0].starts_with(&want), "{want} in\n{md}");
+    let numbers = format!("| 8 | {fa:.3} | {fv:.3} | {:+.3} | [1-{id}.png](1-{id}.png) |", fa - fv);
+    assert!(rows[0].ends_with(&numbers), "{numbers} in\n{md}");
+    let picture = tiny_skia::Pixmap::load_png(png.join(format!("1-{id}.png"))).unwrap();
+    assert_eq!((picture.width(), picture.height()), (800, 800));
 }
