@@ -377,8 +377,9 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The record `air2 predict` asked for: by --scenario-id, or by --index.
-fn find_record(args: &PredictArgs) -> anyhow::Result<(usize, Vec<u8>)> {
+/// The record `air2 predict` asked for, by --scenario-id or by --index,
+/// decoded.
+fn find_record(args: &PredictArgs) -> anyhow::Result<(usize, air2::proto::waymo::Scenario)> {
     use prost::Message;
     let file = args.scenario.display();
     let records = RecordReader::open(&args.scenario).with_context(|| format!("--scenario {file}"))?;
@@ -388,12 +389,18 @@ fn find_record(args: &PredictArgs) -> anyhow::Result<(usize, Vec<u8>)> {
         count = i + 1;
         match &args.scenario_id {
             Some(id) => {
-                let found = air2::proto::waymo::Scenario::decode(&record[..]).ok().and_then(|s| s.scenario_id);
-                if found.as_ref() == Some(id) {
-                    return Ok((i, record));
+                // A record that does not decode cannot be the one asked for.
+                if let Ok(s) = air2::proto::waymo::Scenario::decode(&record[..])
+                    && s.scenario_id.as_ref() == Some(id)
+                {
+                    return Ok((i, s));
                 }
             }
-            None if i == args.index.unwrap_or(0) => return Ok((i, record)),
+            None if i == args.index.unwrap_or(0) => {
+                let s = air2::proto::waymo::Scenario::decode(&record[..])
+                    .with_context(|| format!("--scenario {file}: record {i} is not a WOMD Scenario"))?;
+                return Ok((i, s));
+            }
             None => {}
         }
     }
@@ -405,8 +412,7 @@ fn find_record(args: &PredictArgs) -> anyhow::Result<(usize, Vec<u8>)> {
 
 fn predict(args: PredictArgs) -> anyhow::Result<()> {
     use air2::loadtest::{Method, RequestOptions, SceneForm};
-    use air2::motion_metrics::{JointMode, ScenarioPrediction};
-    use prost::Message;
+    use air2::motion_metrics::ScenarioPrediction;
     if args.num_modes > 64 {
         bail!("--num-modes {}: at most 64 joint modes", args.num_modes);
     }
@@ -418,10 +424,8 @@ fn predict(args: PredictArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty() && !d.is_dir()) {
         bail!("--out {}: {} is not a directory", args.out.display(), dir.display());
     }
-    let (index, record) = find_record(&args)?;
+    let (index, scenario) = find_record(&args)?;
     let file = args.scenario.display();
-    let scenario = air2::proto::waymo::Scenario::decode(&record[..])
-        .with_context(|| format!("--scenario {file}: record {index} is not a WOMD Scenario"))?;
     let scene = Scene::from_womd(&scenario, &Limits::default(), "scenario")
         .with_context(|| format!("--scenario {file}: record {index} is not a valid scene"))?;
     let pair = if args.agents.is_empty() {
@@ -455,18 +459,7 @@ fn predict(args: PredictArgs) -> anyhow::Result<()> {
         }
     })?;
 
-    let prediction = ScenarioPrediction {
-        scenario_id: scene.scenario_id.clone(),
-        object_ids: response.agent_ids.clone(),
-        modes: response
-            .modes
-            .iter()
-            .map(|m| JointMode {
-                confidence: f64::from(m.confidence),
-                trajectories: m.trajectories.iter().map(|t| t.points.iter().map(|p| [p.x, p.y]).collect()).collect(),
-            })
-            .collect(),
-    };
+    let prediction = ScenarioPrediction::from_interaction(&scene.scenario_id, &response);
     let picture = air2::picture::draw(&scene, &prediction, &air2::picture::PictureConfig::default())
         .context("the server's answer cannot be drawn")?;
     std::fs::write(&args.out, picture.to_png()).with_context(|| format!("--out {}: writing", args.out.display()))?;

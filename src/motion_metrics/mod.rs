@@ -97,14 +97,14 @@ pub fn load_scenes(path: impl AsRef<Path>) -> Result<Vec<Scene>, MetricsError> {
         .collect()
 }
 
-/// The type order that picks a pair's breakdown (the official
-/// `GetObjectTypePriority`; `Other` covers the proto's unset type too).
 /// The object type a joint prediction is scored under: the pair's rarest
 /// type (cyclist, then pedestrian, then vehicle), as the official op does.
 pub fn pair_object_type(types: impl IntoIterator<Item = AgentType>) -> Option<AgentType> {
     types.into_iter().max_by_key(|&t| type_priority(t))
 }
 
+/// The type order that picks a pair's breakdown (the official
+/// `GetObjectTypePriority`; `Other` covers the proto's unset type too).
 fn type_priority(t: AgentType) -> u8 {
     match t {
         AgentType::Other => 1,

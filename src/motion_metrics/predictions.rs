@@ -61,6 +61,28 @@ pub(crate) struct Mode {
 }
 
 impl ScenarioPrediction {
+    /// The service's answer to `PredictInteraction` for scenario
+    /// `scenario_id`, as the metrics (and `crate::picture`) take it: the
+    /// modes in the answer's order, each agent's points in the world frame.
+    pub fn from_interaction(scenario_id: &str, response: &crate::proto::air2::v1::PredictInteractionResponse) -> Self {
+        ScenarioPrediction {
+            scenario_id: scenario_id.to_string(),
+            object_ids: response.agent_ids.clone(),
+            modes: response
+                .modes
+                .iter()
+                .map(|m| JointMode {
+                    confidence: f64::from(m.confidence),
+                    trajectories: m
+                        .trajectories
+                        .iter()
+                        .map(|t| t.points.iter().map(|p| [p.x, p.y]).collect())
+                        .collect(),
+                })
+                .collect(),
+        }
+    }
+
     /// Checks the shapes and numbers of every mode (including the points the
     /// metrics do not use: a file with a NaN anywhere is broken) and keeps
     /// the 2 Hz points. `index` names the entry in errors.

@@ -31,7 +31,7 @@ use air2::motion_metrics::{
 };
 use air2::proto::air2::v1 as api;
 use air2::runtime::SessionOptions;
-use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, SceneError, State};
+use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
 use air2::service::Config;
 use air2::service::codec::Encoded;
 use air2::service::pipeline::Pipeline;
@@ -99,18 +99,7 @@ async fn joint(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPrediction> {
     };
     // The pipeline takes requests still encoded, as the gRPC front hands them over.
     let r = p.interaction(Encoded::from_message(&req), None).await.with_context(|| format!("scenario {}", c.id))?;
-    Ok(ScenarioPrediction {
-        scenario_id: c.id.clone(),
-        object_ids: r.agent_ids,
-        modes: r
-            .modes
-            .iter()
-            .map(|m| JointMode {
-                confidence: f64::from(m.confidence),
-                trajectories: m.trajectories.iter().map(|t| points(Some(t))).collect(),
-            })
-            .collect(),
-    })
+    Ok(ScenarioPrediction::from_interaction(&c.id, &r))
 }
 
 async fn marginal_product(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPrediction> {
@@ -400,14 +389,6 @@ pub(crate) fn read_scenes(
     Ok(())
 }
 
-/// The pair every command predicts, scores or describes:
-/// `Scene::interacting_pair` (the scene's `objects_of_interest`, or where it
-/// names none, the first two of its `tracks_to_predict`), the rule
-/// `air2 predict` applies too, so both speak of the same pair.
-pub(crate) fn resolve_eval_pair(scene: &Scene) -> Result<[usize; 2], SceneError> {
-    scene.interacting_pair()
-}
-
 /// Why the official metrics could not score a prediction of this pair, if
 /// they could not (the checks `motion_metrics::score` makes of the scene).
 fn unscoreable(scene: &Scene, pair: [usize; 2], config: &MetricsConfig) -> Option<String> {
@@ -423,7 +404,7 @@ fn unscoreable(scene: &Scene, pair: [usize; 2], config: &MetricsConfig) -> Optio
         .map(|a| format!("agent {} has {} states, the metrics expect {}", a.id, a.states.len(), config.track_len()))
 }
 
-/// Every scenario of `path` whose pair (`resolve_eval_pair`) can be
+/// Every scenario of `path` whose pair (`Scene::interacting_pair`) can be
 /// predicted and scored; the others are skipped into the tally. Fails only
 /// on an unreadable file or when no scenario is left.
 pub(crate) fn load_cases(path: &Path) -> anyhow::Result<(Vec<Case>, SceneTally)> {
@@ -432,7 +413,7 @@ pub(crate) fn load_cases(path: &Path) -> anyhow::Result<(Vec<Case>, SceneTally)>
     let config = MetricsConfig::default();
     let mut ids = std::collections::HashMap::new();
     read_scenes(path, &mut tally, |tally, i, record, scene| {
-        let pair = match resolve_eval_pair(&scene) {
+        let pair = match scene.interacting_pair() {
             Ok(pair) => pair,
             Err(e) => {
                 tally.skip(path, i, &scene.scenario_id, format!("no predictable pair: {e}"));
@@ -592,7 +573,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         anyhow::Ok(())
     })?;
     let (keep, all) = settle(&cases, runs, &mut tally)?;
-    let scenes: Vec<Scene> = cases.iter().zip(&keep).filter(|(_, k)| **k).map(|(c, _)| c.scene.clone()).collect();
+    // The scored scenes, in the order of every method's predictions.
+    let kept: Vec<&Case> = cases.iter().zip(&keep).filter(|(_, k)| **k).map(|(c, _)| c).collect();
+    let scenes: Vec<Scene> = kept.iter().map(|c| c.scene.clone()).collect();
 
     let config = MetricsConfig::default();
     let mut reports = BTreeMap::new();
@@ -613,7 +596,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     std::fs::write(args.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
     // A pair counts for its rarest type, as the metric's breakdowns do.
     let mut pairs: BTreeMap<String, usize> = BTreeMap::new();
-    for (c, _) in cases.iter().zip(&keep).filter(|(_, k)| **k) {
+    for c in &kept {
         let t = air2::motion_metrics::pair_object_type(c.pair.map(|a| c.scene.agents[a].agent_type))
             .expect("a pair has agents");
         *pairs.entry(format!("TYPE_{}", t.name().to_uppercase())).or_default() += 1;
@@ -629,7 +612,6 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     std::fs::write(args.out.join("metrics.md"), &md)?;
     print!("{md}");
     if let Some(dir) = &args.png {
-        let kept: Vec<&Case> = cases.iter().zip(&keep).filter(|(_, k)| **k).map(|(c, _)| c).collect();
         let method = |name: &str| &all.iter().find(|(n, _)| n == name).expect("every run is scored").1;
         worst_pictures(dir, args.worst, &kept, method("air2"), method("const_velocity"), &config)?;
     }

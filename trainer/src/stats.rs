@@ -3,7 +3,7 @@
 //! and `air2-train inspect`, one JSON line per scenario.
 //!
 //! The agents described are each usable scene's pair, resolved as `eval`
-//! resolves it (`eval::resolve_eval_pair`: `objects_of_interest`, else the
+//! resolves it (`Scene::interacting_pair`: `objects_of_interest`, else the
 //! first two `tracks_to_predict`). A scene without a usable pair is skipped
 //! and counted, as everywhere. Definitions (all documented in
 //! docs/sim-vs-real.md):
@@ -38,7 +38,7 @@ use air2::proto::waymo::Scenario;
 use air2::raster::RasterConfig;
 use air2::scene::{AgentType, FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State, wrap_angle};
 
-use crate::eval::{SceneTally, read_scenes, resolve_eval_pair};
+use crate::eval::{SceneTally, read_scenes};
 
 /// 8 s displacement (m) below which an agent stands still (class "stand").
 pub const STAND_M: f64 = 1.0;
@@ -201,10 +201,10 @@ fn outcome(now: &State, then: &State) -> Option<Outcome> {
     } else {
         Manoeuvre::Straight
     };
-    let horizon = FUTURE_STEPS as f64 * STEP_SECONDS;
-    let cv = [now.x + f64::from(now.velocity_x) * horizon, now.y + f64::from(now.velocity_y) * horizon];
+    let cv = now.constant_velocity_future()[FUTURE_STEPS - 1];
     let constant_velocity_error = (then.x - cv[0]).hypot(then.y - cv[1]);
     let speed = f64::from(now.speed());
+    let horizon = FUTURE_STEPS as f64 * STEP_SECONDS;
     let progress_over_constant_velocity = (speed >= MOVING_MPS).then(|| x / (speed * horizon));
     Some(Outcome {
         displacement,
@@ -438,7 +438,7 @@ pub fn file_stats(path: &Path) -> anyhow::Result<FileStats> {
     let mut tally = SceneTally::default();
     let mut obs = Vec::new();
     read_scenes(path, &mut tally, |tally, i, _, scene| {
-        match resolve_eval_pair(&scene) {
+        match scene.interacting_pair() {
             Ok(pair) => {
                 tally.use_scene(&scene);
                 obs.push(observe_scene(&scene, pair));
@@ -555,7 +555,7 @@ pub fn inspect(path: &Path) -> anyhow::Result<()> {
     let mut lines = BTreeMap::new();
     read_scenes(path, &mut tally, |tally, i, _, scene| {
         let points: usize = scene.map_features.iter().map(|f| f.points.len()).sum();
-        let pair = resolve_eval_pair(&scene).map(|p| p.map(|a| scene.agents[a].id));
+        let pair = scene.interacting_pair().map(|p| p.map(|a| scene.agents[a].id));
         let implausible: Vec<serde_json::Value> =
             scene.implausible.iter().map(|r| serde_json::json!({"field": r.field, "reason": r.reason})).collect();
         let line = serde_json::json!({
@@ -599,7 +599,7 @@ pub fn inspect(path: &Path) -> anyhow::Result<()> {
 /// (it is still written) otherwise.
 pub fn check_generated(out: &Path, index: usize, scenario: &Scenario, tally: &mut SceneTally) {
     match Scene::from_womd(scenario, &Limits::default(), "scenario") {
-        Ok(scene) => match resolve_eval_pair(&scene) {
+        Ok(scene) => match scene.interacting_pair() {
             Ok(_) => tally.use_scene(&scene),
             Err(e) => tally.skip(out, index, &scene.scenario_id, format!("no predictable pair: {e}")),
         },
