@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 #
-# air2 container images (README, "Operations"):
+# air2 container images (docs/operations.md#the-container):
 #   docker build -t air2:0.1.0 .                                  # the service (default target)
 #   docker build --target trainer -t air2-train:0.1.0 .           # the trainer, for deploy/kubernetes/training
 #
@@ -20,7 +20,7 @@
 
 # ---------------------------------------------------------------- sources ----
 FROM rust:1.95.0-slim-bookworm AS source
-# build.rs runs `python3 -m pip download onnxruntime==1.31.1` and checks the
+# build.rs runs `python3 -m pip download onnxruntime==<pinned>` and checks the
 # wheel's sha256, so the pip version cannot change what goes into the image;
 # pinning the Debian package version would only break the build at the next
 # bookworm point release.
@@ -29,16 +29,22 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends python3-pip \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
-# .dockerignore keeps target/, .ort/, .git and local data out of the context.
+# .dockerignore keeps target/, .git and local data out of the context.
 COPY . .
 
 # ---------------------------------------------------------------- builder ----
+# build.rs puts the ONNX Runtime library in its OUT_DIR; /out/lib/ collects
+# it for the runtime stages (the version is build.rs's, written once there).
 FROM source AS builder
-RUN cargo build --release --locked -p air2
+RUN cargo build --release --locked -p air2 \
+    && mkdir -p /out/lib \
+    && cp target/release/build/air2-*/out/onnxruntime/libonnxruntime.so.* /out/lib/
 
 # -------------------------------------------------------- trainer builder ----
 FROM source AS trainer-builder
-RUN cargo build --release --locked -p air2-train
+RUN cargo build --release --locked -p air2-train \
+    && mkdir -p /out/lib \
+    && cp target/release/build/air2-*/out/onnxruntime/libonnxruntime.so.* /out/lib/
 
 # ---------------------------------------------------------------- trainer ----
 # Not built by default (BuildKit builds only the stages the target needs).
@@ -46,9 +52,8 @@ FROM debian:bookworm-20260824-slim AS trainer
 RUN groupadd --system --gid 10001 air2 \
     && useradd --system --uid 10001 --gid 10001 --no-create-home --no-log-init \
        --home-dir /nonexistent --shell /usr/sbin/nologin air2
-COPY --from=trainer-builder /src/.ort/onnxruntime-1.31.1/libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so.1.31.1
+COPY --from=trainer-builder /out/lib/ /usr/local/lib/
 COPY --from=trainer-builder /src/target/release/air2-train /usr/local/bin/air2-train
-ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so.1.31.1
 USER 10001:10001
 WORKDIR /work
 ENTRYPOINT ["air2-train"]
@@ -64,14 +69,13 @@ RUN groupadd --system --gid 10001 air2 \
     && useradd --system --uid 10001 --gid 10001 --no-create-home --no-log-init \
        --home-dir /nonexistent --shell /usr/sbin/nologin air2
 # ONNX Runtime is loaded at run time (ort's load-dynamic); runtime::locate
-# would also find it in ../lib from the executable, ORT_DYLIB_PATH makes it
-# explicit. The default models are compiled into the binary.
-COPY --from=builder /src/.ort/onnxruntime-1.31.1/libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so.1.31.1
+# finds it in ../lib from the executable (/usr/local/bin -> /usr/local/lib).
+# The default models are compiled into the binary.
+COPY --from=builder /out/lib/ /usr/local/lib/
 COPY --from=builder /src/target/release/air2 /usr/local/bin/air2
 COPY deploy/air2.toml /etc/air2/air2.toml
 # A few scenarios for `air2 loadtest` smoke tests against a running container.
 COPY tests/fixtures/intersections.tfrecord /usr/local/share/air2/fixtures/intersections.tfrecord
-ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so.1.31.1
 USER 10001:10001
 # gRPC (air2.v1.PredictionService, grpc.health.v1, reflection) and GET /metrics.
 EXPOSE 50051 9090

@@ -1,12 +1,15 @@
-//! Build script: compiles the protos with protox (no system protoc) and makes
-//! sure the pinned ONNX Runtime shared library is on disk.
+//! Build script of the server: generates the gRPC service code over the
+//! messages and the descriptor set `air2-core` generates, and makes sure the
+//! pinned ONNX Runtime shared library is on disk.
 //!
 //! ONNX Runtime comes from the `onnxruntime` PyPI wheel, the only place this
 //! project may fetch binaries from. The wheel is pinned by version and sha256;
-//! the one file we need is extracted into `.ort/` (git-ignored), where
-//! `.cargo/config.toml` points `ORT_DYLIB_PATH` for `cargo run` / `cargo test`.
-//! A failed fetch is a warning, not a build error: the library then reports a
-//! clear error at run time, and users can point `ORT_DYLIB_PATH` elsewhere.
+//! the one file we need is extracted into this package's `OUT_DIR` (cargo's,
+//! under `target/`), and its path and the version are handed to the crate as
+//! `AIR2_ORT_DYLIB` and `AIR2_ORT_VERSION` (`runtime.rs` reads them: the
+//! version is written here only). A failed fetch is a warning, not a build
+//! error: the library then reports a clear error at run time, and users can
+//! point `ORT_DYLIB_PATH` at their own build.
 
 use std::env;
 use std::fs;
@@ -18,7 +21,6 @@ use prost::Message;
 use sha2::{Digest, Sha256};
 
 const ORT_VERSION: &str = "1.31.1";
-const ORT_MEMBER: &str = "onnxruntime/capi/libonnxruntime.so.1.31.1";
 
 /// (target arch, wheel platform tag, sha256 of the cp311 wheel).
 const ORT_WHEELS: &[(&str, &str, &str)] = &[
@@ -27,6 +29,10 @@ const ORT_WHEELS: &[(&str, &str, &str)] = &[
 ];
 
 fn main() {
+    println!("cargo:rerun-if-changed=build.rs");
+    println!("cargo:rerun-if-env-changed=AIR2_ORT_FETCH");
+    println!("cargo:rerun-if-env-changed=PYTHON");
+    println!("cargo:rustc-env=AIR2_ORT_VERSION={ORT_VERSION}");
     compile_protos();
     if env::var("AIR2_ORT_FETCH").as_deref() == Ok("0") {
         println!("cargo:warning=AIR2_ORT_FETCH=0: not fetching ONNX Runtime");
@@ -39,19 +45,17 @@ fn main() {
 }
 
 fn compile_protos() {
-    let files = [
-        "air2/v1/scene.proto",
-        "air2/v1/prediction_service.proto",
-        "waymo_open_dataset/protos/map.proto",
-        "waymo_open_dataset/protos/scenario.proto",
-        "onnx/onnx.proto",
-    ];
-    println!("cargo:rerun-if-changed=proto");
-    let fds = protox::compile(files, ["proto"]).expect("protos must compile");
-    let out = PathBuf::from(env::var("OUT_DIR").unwrap());
-    // The encoded descriptor set feeds gRPC server reflection.
-    fs::write(out.join("air2_descriptor.bin"), fds.encode_to_vec()).unwrap();
+    // The descriptor set air2-core's build script compiled (its `links`
+    // key hands us the path), so the protos are listed and compiled once.
+    let path = env::var("DEP_AIR2_PROTO_DESCRIPTOR_SET").expect("air2-core's build script exports its descriptor set");
+    println!("cargo:rerun-if-changed={path}");
+    let bytes = fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let fds = prost_types::FileDescriptorSet::decode(bytes.as_slice()).expect("air2-core's descriptor set decodes");
+    // Messages are air2-core's; only the service code is generated here.
     tonic_prost_build::configure()
+        .extern_path(".air2.v1", "::air2_core::proto::air2::v1")
+        .extern_path(".waymo.open_dataset", "::air2_core::proto::waymo")
+        .extern_path(".onnx", "::air2_core::proto::onnx")
         // INVALID_ARGUMENT for requests that do not decode (see the module).
         .codec_path("crate::service::codec::ApiCodec")
         .build_server(true)
@@ -92,11 +96,11 @@ fn raw_request_server() {
 }
 
 fn fetch_onnxruntime() -> Result<(), String> {
-    let manifest = PathBuf::from(env::var("CARGO_MANIFEST_DIR").unwrap());
-    let dir = manifest.join(".ort").join(format!("onnxruntime-{ORT_VERSION}"));
+    let dir = PathBuf::from(env::var("OUT_DIR").unwrap()).join("onnxruntime");
     let lib = dir.join(format!("libonnxruntime.so.{ORT_VERSION}"));
-    println!("cargo:rerun-if-changed={}", lib.display());
-    println!("cargo:rerun-if-env-changed=AIR2_ORT_FETCH");
+    // Set even when the fetch fails: runtime.rs lists it among the places
+    // it looked.
+    println!("cargo:rustc-env=AIR2_ORT_DYLIB={}", lib.display());
     if lib.exists() {
         return Ok(());
     }
@@ -138,7 +142,8 @@ fn download_and_extract(download: &Path, platform: &str, sha: &str, lib: &Path) 
         return Err(format!("{}: sha256 {got}, expected {sha}", wheel.display()));
     }
     let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| e.to_string())?;
-    let mut member = zip.by_name(ORT_MEMBER).map_err(|e| format!("{ORT_MEMBER}: {e}"))?;
+    let member_name = format!("onnxruntime/capi/libonnxruntime.so.{ORT_VERSION}");
+    let mut member = zip.by_name(&member_name).map_err(|e| format!("{member_name}: {e}"))?;
     let mut data = Vec::with_capacity(member.size() as usize);
     member.read_to_end(&mut data).map_err(|e| e.to_string())?;
     // Write then rename, so a concurrent build never sees half a library.

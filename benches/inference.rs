@@ -1,7 +1,7 @@
 //! The bare ONNX Runtime cost of one PredictInteraction with the built-in
 //! default models, on the fixture's first pair, with the session options the
 //! server uses by default (intra-op threads = cores, no spinning): the
-//! baseline the service's end-to-end latency is compared with (README,
+//! baseline the service's end-to-end latency is compared with (docs/benchmarks.md#service-benchmarks,
 //! "Service benchmarks").
 //! - `ort/air_2_images`, `ort/air2_2_images`: one `Backend::run` of each
 //!   model on the request's two rows (re-rasterized mode makes both calls);
@@ -18,19 +18,19 @@
 
 use air2::inference::{AirModel, AirSpec, Backend, JointModel, JointSpec, Rows, load_backend};
 use air2::runtime::SessionOptions;
-use air2::scene::{Limits, Scene};
 use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+use air2_core::scene::{Limits, Scene};
 use criterion::{Criterion, criterion_group, criterion_main};
 
 fn bench(c: &mut Criterion) {
     let opts = SessionOptions { intra_threads: air2::service::Config::cores(), spinning: false };
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/intersections.tfrecord");
-    let record = air2::tfrecord::RecordReader::open(fixture).unwrap().next().unwrap().unwrap();
+    let record = air2_core::tfrecord::RecordReader::open(fixture).unwrap().next().unwrap().unwrap();
     let scene = Scene::from_womd_bytes(&record, &Limits::default(), "s").unwrap();
     let pair = scene.resolve_pair(&scene.objects_of_interest, "pair").unwrap();
 
-    let (air_meta, mut air) = load_backend(DEFAULT_AIR, air2::contract::ModelKind::Air, &opts).unwrap();
-    let (joint_meta, mut joint) = load_backend(DEFAULT_AIR2, air2::contract::ModelKind::Air2, &opts).unwrap();
+    let (air_meta, mut air) = load_backend(DEFAULT_AIR, air2_core::contract::ModelKind::Air, &opts).unwrap();
+    let (joint_meta, mut joint) = load_backend(DEFAULT_AIR2, air2_core::contract::ModelKind::Air2, &opts).unwrap();
     let air_spec = AirSpec::new(air_meta).unwrap();
     let joint_spec = JointSpec::new(joint_meta.clone()).unwrap();
     let (air_rows, bases) = air_spec.rows(&scene, &pair).unwrap();
@@ -54,7 +54,7 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("decode");
     for (name, penalty) in [("plain", 1.0), ("collision_penalty_0.5", 0.5), ("collision_penalty_0", 0.0)] {
         let mut meta = joint_meta.clone();
-        meta.decoding = air2::contract::Decoding { temperature: 1.0, collision_penalty: penalty };
+        meta.decoding = air2_core::contract::Decoding { temperature: 1.0, collision_penalty: penalty };
         let spec = JointSpec::new(meta).unwrap();
         g.bench_function(name, |b| b.iter(|| spec.decode(&scene, pair, std::slice::from_ref(&out), 6)));
     }

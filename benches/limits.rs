@@ -1,5 +1,5 @@
 //! What one request can cost the server's CPU at the default limits: the
-//! figures behind the README's "What we guarantee" worst case per request.
+//! figures behind docs/resource-bounds.md's worst case per request.
 //! - `limits/wire_check_16mib_refused`: `scene::wire::check_request` on a
 //!   16 MiB snapshot of empty agent states (the memory-amplification
 //!   attack), refused at the count before anything is decoded;
@@ -15,10 +15,10 @@
 
 use air2::inference::{AirSpec, JointSpec};
 use air2::proto::air2::v1 as api;
-use air2::raster::DrawBudget;
-use air2::scene::Limits;
-use air2::service::pipeline::prepare_interaction;
 use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+use air2_core::prepare::prepare_interaction;
+use air2_core::raster::DrawBudget;
+use air2_core::scene::Limits;
 use criterion::{Criterion, criterion_group, criterion_main};
 use prost::Message;
 
@@ -56,8 +56,8 @@ fn request(scene: api::Scene) -> Vec<u8> {
 
 fn bench(c: &mut Criterion) {
     let limits = Limits::default();
-    let air = AirSpec::new(air2::contract::ModelMetadata::from_onnx(DEFAULT_AIR).unwrap()).unwrap();
-    let joint = JointSpec::new(air2::contract::ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap()).unwrap();
+    let air = AirSpec::new(air2_core::contract::ModelMetadata::from_onnx(DEFAULT_AIR).unwrap()).unwrap();
+    let joint = JointSpec::new(air2_core::contract::ModelMetadata::from_onnx(DEFAULT_AIR2).unwrap()).unwrap();
     let budget = DrawBudget::new(limits.max_drawn_pixels, None);
     let mut g = c.benchmark_group("limits");
     g.sample_size(10);
@@ -67,7 +67,7 @@ fn bench(c: &mut Criterion) {
     let amplifying = request(amplifying);
     assert!(amplifying.len() >= 16 << 20);
     g.bench_function("wire_check_16mib_refused", |b| {
-        b.iter(|| air2::scene::wire::check_request(&amplifying, &limits).unwrap_err())
+        b.iter(|| air2_core::scene::wire::check_request(&amplifying, &limits).unwrap_err())
     });
 
     // ~20 bytes a point: the largest message holds ~800k, 5 km away.

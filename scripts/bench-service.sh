@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Service benchmarks (README, "Service benchmarks"): starts `air2 serve` with
+# Service benchmarks (docs/benchmarks.md#service-benchmarks): starts `air2 serve` with
 # the built-in models in each configuration, drives it with `air2 loadtest`
 # at concurrency 1, 4 and 16, and prints one JSON line per run, plus the
 # server's own per-stage means from /metrics. Run on an otherwise idle

@@ -3,9 +3,9 @@
 
 Every check prints one line, PASS or FAIL with the reason; the exit status is
 1 if any failed. Needs the packages of scripts/check-deploy-requirements.txt
-and, for the Kustomize builds, the path of libpykustomize.so in
-AIR2_KUSTOMIZE_LIB (the real Kustomize, sigs.k8s.io/kustomize/api, compiled
-to a C library and shipped in the `pykustomize` wheel).
+and, for the Kustomize builds, kubectl (AIR2_KUBECTL, else `kubectl` on the
+PATH): `kubectl kustomize DIR` renders each build with kubectl's defaults, as
+`kubectl apply -k DIR` would, from the local files and without a cluster.
 
 Checks:
 - Dockerfile(s): hadolint clean; every `# hadolint ignore=` has a reason
@@ -13,9 +13,10 @@ Checks:
   the build context (and is not excluded by .dockerignore) or is an output of
   a `cargo build` in the stage it is copied from; the ONNX Runtime path
   matches build.rs; the build commands are CI's; EXPOSE, HEALTHCHECK, USER.
-- deploy/air2.toml: parses, has every key of the README's Configuration
-  table at its default (except the container's deliberate overrides), and
-  the Kubernetes base's copy is identical.
+- deploy/air2.toml: parses, has every key of the service doc's Configuration
+  table (docs/service.md, or README.md where that has the table) at its
+  default (except the container's deliberate overrides), and the Kubernetes
+  base's copy is identical.
 - Kubernetes: every manifest file, and `kustomize build` of the base and of
   each overlay, validates against the pinned Kubernetes schemas (strict:
   unknown fields are errors; a kind without a schema is an error), plus the
@@ -26,17 +27,17 @@ Checks:
   Prometheus target is air2's metrics port; Grafana provisioning parses.
 - Grafana dashboard: valid JSON, unique panel ids, every query uses only
   metrics the service exports (src/service/telemetry.rs) with the right
-  histogram suffixes.
+  histogram suffixes; the service doc lists every metric.
 """
 
 from __future__ import annotations
 
-import ctypes
 import fnmatch
 import json
 import os
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -54,6 +55,9 @@ K8S = ROOT / "deploy" / "kubernetes"
 # schema kubernetes-validate ships.
 KUBE_VERSIONS = ["1.31.0", "1.37.0"]
 OVERLAYS = ["base", "overlays/dev", "overlays/prod"]
+# Where the service's Configuration table and metrics list live: the first of
+# these with a `### Configuration` heading.
+SERVICE_DOCS = [ROOT / "docs" / "service.md", ROOT / "README.md"]
 # Values deploy/air2.toml sets differently from the built-in defaults, on purpose.
 CONTAINER_OVERRIDES = {"logging.format": "json"}
 
@@ -84,10 +88,19 @@ def telemetry_metrics() -> dict[str, str]:
     return {m.group(2): m.group(1) for m in re.finditer(r'describe_(counter|gauge|histogram)!\(\s*"([a-z0-9_]+)"', src)}
 
 
-def readme_config_table() -> dict[str, str]:
-    """key -> default text, from the README's Configuration table."""
-    text = (ROOT / "README.md").read_text()
-    sec = text.split("### Configuration", 1)[1]
+def service_doc() -> Path:
+    for p in SERVICE_DOCS:
+        if p.exists() and re.search(r"^### Configuration$", p.read_text(), re.M):
+            return p
+    return SERVICE_DOCS[-1]
+
+
+def config_table(doc: Path) -> dict[str, str]:
+    """key -> default text, from the doc's Configuration table."""
+    parts = re.split(r"^### Configuration$", doc.read_text(), maxsplit=1, flags=re.M)
+    if len(parts) < 2:
+        return {}
+    sec = parts[1]
     rows = {}
     for line in sec.splitlines():
         m = re.match(r"^\| `([a-z0-9_.*]+)`(?:, `([a-z0-9_.]+)`)? \| (.+?) \| (.*) \|$", line)
@@ -199,8 +212,12 @@ def check_dockerfile(path: Path, hadolint: str) -> None:
             for flag, output in builds.items():
                 if re.search(re.escape(flag) + r"(\s|$)", args):
                     current["outputs"].add(output)
-            # build.rs writes the ONNX Runtime library during any cargo build.
-            current["outputs"].add(f".ort/onnxruntime-{ver}/libonnxruntime.so.{ver}")
+            # build.rs writes the ONNX Runtime library into its OUT_DIR during
+            # any cargo build; the stage collects it in /out/lib/.
+            if "/out/lib" in args:
+                ok = "target/release/build/air2-*/out/onnxruntime/libonnxruntime.so." in args
+                check(ok, f"{name}:{line}: collects the ONNX Runtime library build.rs fetched into /out/lib/")
+                current["outputs"].add("/out/lib/")
         elif word in ("COPY", "ADD"):
             flags, words = copy_args(args)
             srcs = words[:-1]
@@ -211,15 +228,15 @@ def check_dockerfile(path: Path, hadolint: str) -> None:
                 for s in srcs:
                     wd = src_stage["workdir"].rstrip("/") + "/"
                     r_ = s[len(wd):] if s.startswith(wd) else None
-                    if r_ is not None and r_ in src_stage["outputs"]:
+                    if s in src_stage["outputs"]:
+                        check(True, f"{name}:{line}: {s} is built in stage {flags['from']}")
+                    elif r_ is not None and r_ in src_stage["outputs"]:
                         check(True, f"{name}:{line}: {s} is built in stage {flags['from']}")
                     elif r_ is not None:
                         check((ROOT / r_).exists() and not excluded_by_dockerignore(r_, pats),
                               f"{name}:{line}: {s} exists in the build context (stage {flags['from']} copies it in)")
                     else:
                         check(False, f"{name}:{line}: {s}", f"outside {wd} of stage {flags['from']}: neither a build output nor a context file")
-                    if "onnxruntime" in s:
-                        check(f"onnxruntime-{ver}/libonnxruntime.so.{ver}" in s, f"{name}:{line}: ONNX Runtime {ver} as pinned in build.rs")
             else:
                 for s in srcs:
                     p = os.path.normpath(s)
@@ -243,8 +260,11 @@ def check_dockerfile(path: Path, hadolint: str) -> None:
     cmd = [a for _, w, a, _ in tail if w == "CMD"]
     check(ep == ['["air2"]'] and cmd == ['["serve", "--config", "/etc/air2/air2.toml"]'],
           f"{name}: ENTRYPOINT air2, CMD serve --config /etc/air2/air2.toml", f"{ep} {cmd}")
-    env = " ".join(a for _, w, a, _ in tail if w == "ENV")
-    check(f"ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so.{ver}" in env, f"{name}: ORT_DYLIB_PATH points at the copied library")
+    # runtime::locate looks in ../lib from the executable: /usr/local/lib.
+    libs = [a for _, w, a, _ in tail if w == "COPY" and "/out/lib/" in a]
+    check(bool(libs) and libs[0].split()[-1] == "/usr/local/lib/" and any(
+        w == "COPY" and a.endswith("/usr/local/bin/air2") for _, w, a, _ in tail),
+        f"{name}: ONNX Runtime {ver} in /usr/local/lib, beside ../lib of /usr/local/bin/air2")
 
 
 # ---------------------------------------------------------------- air2.toml --
@@ -281,8 +301,9 @@ def check_config() -> dict:
     check(True, "deploy/air2.toml parses")
     flat = flatten(cfg)
     text = path.read_text()
-    table = readme_config_table()
-    check(len(table) > 20, "README Configuration table found", f"{len(table)} rows")
+    doc = service_doc()
+    table = config_table(doc)
+    check(len(table) > 20, f"{rel(doc)}: Configuration table found", f"{len(table)} rows")
     limits_row = table.pop("limits.*", "")
     for m in re.finditer(r"`(max_[a-z_]+)` ([0-9.e]+)", limits_row):
         table[f"limits.{m.group(1)}"] = m.group(2)
@@ -298,7 +319,7 @@ def check_config() -> dict:
             shown = re.search(rf"^#\s*{re.escape(leaf)}\s*=", text, re.M) is not None
             check(shown and "unset" in default, f"air2.toml: {key} (default {default}) is shown commented out")
     unknown = sorted(set(flat) - set(table))
-    check(not unknown, "air2.toml: no key outside the README's table", ", ".join(unknown))
+    check(not unknown, f"air2.toml: no key outside {rel(doc)}'s table", ", ".join(unknown))
     check(flat.get("server.addr", "").startswith("0.0.0.0:") and flat.get("server.metrics_addr", "").startswith("0.0.0.0:"),
           "air2.toml: listens on 0.0.0.0")
     copy = K8S / "base" / "air2.toml"
@@ -309,30 +330,43 @@ def check_config() -> dict:
 # --------------------------------------------------------------- Kubernetes --
 
 class Kustomize:
-    def __init__(self, lib: str):
-        self.lib = ctypes.CDLL(lib)
-        self.lib.pykustomize_version_string.restype = ctypes.c_void_p
-        self.lib.pykustomize_last_error.restype = ctypes.c_void_p
-        self.lib.pykustomize_build.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.POINTER(ctypes.c_void_p)]
-        self.lib.pykustomize_free.argtypes = [ctypes.c_void_p]
+    """The Kustomize built into kubectl: `kubectl kustomize DIR`, no cluster."""
 
-    def _str(self, ptr) -> str:
-        s = ctypes.string_at(ptr).decode()
-        self.lib.pykustomize_free(ptr)
-        return s
+    def __init__(self, kubectl: str):
+        self.kubectl = kubectl
+        r = subprocess.run([kubectl, "version", "--client", "-o", "json"], capture_output=True, text=True, timeout=60)
+        if r.returncode != 0:
+            raise OSError(f"{kubectl} version --client: {(r.stderr or r.stdout).strip()}")
+        v = json.loads(r.stdout)
+        self.label = f"kubectl {v['clientVersion']['gitVersion']}, kustomize {v.get('kustomizeVersion', '?')}"
 
     def version(self) -> str:
-        return ctypes.string_at(self.lib.pykustomize_version_string()).decode()
+        return self.label
 
     def build(self, path: Path) -> str:
-        opts = json.dumps({"load_restrictions": 0, "reorder": "legacy", "add_managedby_label": False,
-                           "enable_plugins": False, "enable_helm": False, "helm_command": ""})
-        out = ctypes.c_void_p()
-        rc = self.lib.pykustomize_build(str(path).encode(), opts.encode(), ctypes.byref(out))
-        if rc != 0:
-            err = self.lib.pykustomize_last_error()
-            raise RuntimeError(ctypes.string_at(err).decode() if err else f"kustomize build failed ({rc})")
-        return self._str(out.value)
+        try:
+            r = subprocess.run([self.kubectl, "kustomize", str(path)], capture_output=True, text=True, timeout=120)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError("kubectl kustomize took over 120 s") from None
+        if r.returncode != 0:
+            raise RuntimeError(kubectl_error(r.stderr or r.stdout) or f"kubectl kustomize exited {r.returncode}")
+        return r.stdout
+
+
+def kubectl_error(text: str) -> str:
+    """kubectl's error on one line, without its log prefix (`E1217 ... "command failed" err=`)."""
+    text = text.strip()
+    m = re.match(r'^[EFWI]\d{4} [\d:.]+\s+\d+ [^\]]+\] "command failed" err=(.*)$', text, re.S)
+    if m:
+        text = m.group(1)
+        if text.startswith('"') and text.endswith('"'):
+            try:
+                text = json.loads(text)
+            except ValueError:
+                pass
+        elif text.startswith("<") and text.endswith(">"):
+            text = text[1:-1]
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
 def validate_docs(docs: list[dict], label: str) -> None:
@@ -473,7 +507,7 @@ def check_kubernetes(ks: Kustomize | None, drain_s: float) -> None:
     check(r.returncode == 0, "training: the wrapper is valid POSIX sh (sh -n)", r.stderr.strip())
 
     if ks is None:
-        check(False, "kustomize build", "no Kustomize library (AIR2_KUSTOMIZE_LIB)")
+        check(False, "kustomize build", "no kubectl (set AIR2_KUBECTL or put kubectl on the PATH; scripts/check-deploy.sh says how to install it)")
         return
     OUT.mkdir(parents=True, exist_ok=True)
     for o in OVERLAYS:
@@ -564,9 +598,10 @@ def check_dashboard() -> None:
     check(True, f"{rel(f)} is valid JSON")
     metrics = telemetry_metrics()
     check(len(metrics) >= 7, "the service's metric names found in src/service/telemetry.rs", str(metrics))
-    readme = (ROOT / "README.md").read_text()
+    doc = service_doc()
+    doc_text = doc.read_text()
     for m in metrics:
-        check(f"`{m}" in readme, f"README lists metric {m}")
+        check(f"`{m}" in doc_text, f"{rel(doc)} lists metric {m}")
     panels = dash.get("panels", [])
     ids = [p["id"] for p in panels]
     check(len(ids) == len(set(ids)), "dashboard: panel ids are unique")
@@ -607,13 +642,13 @@ def main() -> int:
     flat = check_config()
     drain = float(flat.get("server.drain_timeout_s", 20))
     metrics_port = int(str(flat.get("server.metrics_addr", "0.0.0.0:9090")).rsplit(":", 1)[1])
-    lib = os.environ.get("AIR2_KUSTOMIZE_LIB")
+    kubectl = os.environ.get("AIR2_KUBECTL") or shutil.which("kubectl")
     ks = None
-    if lib:
+    if kubectl:
         try:
-            ks = Kustomize(lib)
-        except OSError as e:
-            check(False, "loading the Kustomize library", str(e))
+            ks = Kustomize(kubectl)
+        except (OSError, ValueError, KeyError, subprocess.TimeoutExpired) as e:
+            check(False, f"kubectl ({kubectl}) runs and reports its version", str(e))
     check_kubernetes(ks, drain)
     check_compose(metrics_port)
     check_dashboard()

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs the cargo-fuzz targets (fuzz/) for SECONDS each, one after the other:
 #   bash scripts/fuzz.sh [SECONDS] [TARGET...]     (default: 60, all targets)
-# CI runs the 60 s smoke; the README's "Fuzzing" section records the long
+# CI runs the 60 s smoke; docs/reliability.md#fuzzing records the long
 # runs (1800 s per target). Installs cargo-fuzz from crates.io if missing;
 # libFuzzer needs nightly flags, which RUSTC_BOOTSTRAP=1 allows on stable.
 #
@@ -9,7 +9,7 @@
 # of the committed seeds fuzz/seeds/<target>/. A failing input is written to
 # fuzz/artifacts/<target>/ and the script exits non-zero; after fixing it,
 # copy the input to fuzz/regressions/<target>/ so that
-# tests/fuzz_regressions.rs replays it on every `cargo test`.
+# crates/air2-core/tests/fuzz_regressions.rs replays it on every `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -23,8 +23,7 @@ if ! command -v cargo-fuzz >/dev/null 2>&1; then
 fi
 
 export RUSTC_BOOTSTRAP=1
-# The targets never run ONNX Runtime; no need to fetch it for this build.
-export AIR2_ORT_FETCH=0
+# The targets depend on air2-core only (no server, no ONNX Runtime).
 mkdir -p out/fuzz
 cd fuzz
 cargo fuzz build

@@ -44,7 +44,7 @@ instead of waiting for the machine to have them:
     python3 scripts/reliability.py --skip-overload --soak-seconds 300 \
         --dip-every 20 --dip-seconds 2 --dip-threads 2 --out out/reliability/dips
 
-(the README's "Dips in capacity" runs: two busy loops took 85-90% of a
+(docs/reliability.md "Dips in capacity" runs: two busy loops took 85-90% of a
 core; one takes about half as much)
 """
 

@@ -1,34 +1,17 @@
-//! air2: joint motion prediction for two interacting road users (AIR², Wu &
-//! Wu 2021), as a library shared by the gRPC service and the offline trainer.
+//! air2: the server of AIR² joint motion prediction (Wu & Wu 2021) for two
+//! interacting road users, as a library behind the `air2` binary.
 //!
-//! Everything both sides must agree on lives here, once: the scene model and
-//! its validation, the WOMD reader, the rasterizer and its geometry, and the
-//! ONNX Runtime loader. The trainer (`trainer/`) and the server (`air2 serve`)
-//! call the same functions, so what a model saw in training is what it sees
-//! in production.
-//!
-//! Data flows one way: bytes ([`tfrecord`], [`proto`]) -> a validated
-//! [`scene::Scene`] -> images ([`raster`]) -> the network ([`runtime`]).
-//! Offline, [`motion_metrics`] scores joint predictions against recorded
-//! scenes with the official WOMD interaction metrics, and [`picture`] draws
-//! a joint prediction over its scene for people to look at.
+//! Layered like a text-embeddings-inference router: a front ([`service`]:
+//! connections, calls, admission, the gRPC handlers, metrics, shutdown), a
+//! core (`service::pipeline` and `service::batcher`: pre-processing on the
+//! blocking pool, a batching queue on its own task, an inference
+//! orchestrator with a concurrency limit) and a backend ([`inference`]'s
+//! `Backend` trait, implemented with ONNX Runtime, which [`runtime`] finds
+//! and loads). What the trainer shares with the server (scenes, rasters,
+//! features, anchors, the model contract) is `air2-core`; the metrics are
+//! `air2-metrics`. See ARCHITECTURE.md.
 
-pub mod anchors;
-pub mod cancel;
-pub mod contract;
-pub mod features;
-pub mod fixture;
-pub mod frame;
-pub mod fuzz_checks;
 pub mod inference;
-pub mod loadtest;
-pub mod motion_metrics;
-pub mod onnx;
-pub mod picture;
 pub mod proto;
-pub mod raster;
 pub mod runtime;
-pub mod scene;
 pub mod service;
-pub mod spline;
-pub mod tfrecord;

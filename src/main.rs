@@ -1,22 +1,22 @@
 //! The `air2` binary: `serve` runs the gRPC service (the default command of
 //! the container), `health` checks a running one (the container's
 //! HEALTHCHECK), `loadtest` replays recorded scenarios against a running
-//! server (see `air2::loadtest`), `render` draws the network's input images
+//! server (see `air2_loadtest`), `render` draws the network's input images
 //! of a recorded scenario, for people to check the rasterizer's conventions,
 //! and `predict` asks a running server for one scene's joint modes and draws
-//! them (see `air2::picture`) with a table of the numbers.
+//! them (see `air2_metrics::picture`) with a table of the numbers.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 
-use air2::raster::{RasterConfig, Rasterizer};
-use air2::scene::{Limits, Scene};
 use air2::service::config::LoggingConfig;
 use air2::service::telemetry::init_logging;
 use air2::service::{Config, ModelSources, check_health};
-use air2::tfrecord::RecordReader;
+use air2_core::raster::{RasterConfig, Rasterizer};
+use air2_core::scene::{Limits, Scene};
+use air2_core::tfrecord::RecordReader;
 
 #[derive(Parser)]
 #[command(name = "air2", version, about = "AIR² joint motion prediction")]
@@ -46,7 +46,7 @@ enum Command {
 
 #[derive(clap::Args)]
 struct ServeArgs {
-    /// Configuration file (TOML); see the README for every key. Environment
+    /// Configuration file (TOML); see docs/service.md#configuration for every key. Environment
     /// variables `AIR2__SECTION__KEY` override it.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -150,7 +150,7 @@ struct LoadtestArgs {
     /// snapshot.
     #[arg(long)]
     womd: bool,
-    /// Print one JSON object (fields: see `air2::loadtest::Report`).
+    /// Print one JSON object (fields: see `air2_loadtest::Report`).
     #[arg(long)]
     json: bool,
     /// Modes asked for (num_modes / max_modes); 0 = the server's default.
@@ -261,7 +261,7 @@ fn health(args: HealthArgs) -> anyhow::Result<()> {
 }
 
 fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
-    use air2::loadtest::{Load, Method, RequestOptions, RunConfig, SceneForm, Stop, Workload};
+    use air2_loadtest::{Load, Method, RequestOptions, RunConfig, SceneForm, Stop, Workload};
     let load = match (args.concurrency, args.rate) {
         (_, Some(r)) => Load::Rate(r),
         (c, None) => Load::Concurrency(c.unwrap_or(1)),
@@ -297,8 +297,8 @@ fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
         );
     }
     let report = tokio::runtime::Runtime::new().context("starting the Tokio runtime")?.block_on(async {
-        let channel = air2::loadtest::connect(&args.addr).await?;
-        air2::loadtest::run(channel, &workload, &config).await
+        let channel = air2_loadtest::connect(&args.addr).await?;
+        air2_loadtest::run(channel, &workload, &config).await
     })?;
     if args.json {
         println!("{}", report.to_json());
@@ -347,7 +347,7 @@ fn render(args: RenderArgs) -> anyhow::Result<()> {
                     (None, OverlayFrom::ConstantVelocity) => scene.current_state(partner).constant_velocity_future(),
                     (None, OverlayFrom::GroundTruth) => {
                         let f = scene.future(partner);
-                        if f.len() < air2::scene::FUTURE_STEPS || f.iter().any(|s| !s.valid) {
+                        if f.len() < air2_core::scene::FUTURE_STEPS || f.iter().any(|s| !s.valid) {
                             bail!(
                                 "agent {} has no fully valid recorded future; use --overlay-from constant-velocity",
                                 scene.agents[partner].id
@@ -411,8 +411,8 @@ fn find_record(args: &PredictArgs) -> anyhow::Result<(usize, air2::proto::waymo:
 }
 
 fn predict(args: PredictArgs) -> anyhow::Result<()> {
-    use air2::loadtest::{Method, RequestOptions, SceneForm};
-    use air2::motion_metrics::ScenarioPrediction;
+    use air2_loadtest::{Method, RequestOptions, SceneForm};
+    use air2_metrics::ScenarioPrediction;
     if args.num_modes > 64 {
         bail!("--num-modes {}: at most 64 joint modes", args.num_modes);
     }
@@ -439,20 +439,20 @@ fn predict(args: PredictArgs) -> anyhow::Result<()> {
         form: if args.womd { SceneForm::Womd } else { SceneForm::Snapshot },
         num_modes: args.num_modes,
     };
-    let body = air2::loadtest::encode_request(&scenario, &ids, options)
+    let body = air2_loadtest::encode_request(&scenario, &ids, options)
         .with_context(|| format!("--scenario {file}: record {index} cannot be sent"))?;
 
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let response = runtime.block_on(async {
-        let channel = air2::loadtest::connect(&args.addr)
+        let channel = air2_loadtest::connect(&args.addr)
             .await
             .map_err(|e| anyhow::anyhow!("--addr: {e} (is `air2 serve` running there?)"))?;
-        match tokio::time::timeout(timeout, air2::loadtest::predict_interaction(channel, body)).await {
+        match tokio::time::timeout(timeout, air2_loadtest::predict_interaction(channel, body)).await {
             Ok(Ok(r)) => Ok(r),
             Ok(Err(s)) => Err(anyhow::anyhow!(
                 "the server at --addr {} refused the request: {}: {}",
                 args.addr,
-                air2::loadtest::code_name(s.code()),
+                air2_loadtest::code_name(s.code()),
                 s.message()
             )),
             Err(_) => Err(anyhow::anyhow!("--addr {}: no answer within --timeout {} s", args.addr, args.timeout)),
@@ -460,7 +460,7 @@ fn predict(args: PredictArgs) -> anyhow::Result<()> {
     })?;
 
     let prediction = ScenarioPrediction::from_interaction(&scene.scenario_id, &response);
-    let picture = air2::picture::draw(&scene, &prediction, &air2::picture::PictureConfig::default())
+    let picture = air2_metrics::picture::draw(&scene, &prediction, &air2_metrics::picture::PictureConfig::default())
         .context("the server's answer cannot be drawn")?;
     std::fs::write(&args.out, picture.to_png()).with_context(|| format!("--out {}: writing", args.out.display()))?;
 
@@ -492,8 +492,8 @@ fn predict(args: PredictArgs) -> anyhow::Result<()> {
 /// endpoints and joint ADE / FDE against the logged future, then the
 /// scene's minADE / minFDE per horizon, all by the metric's own per-scene
 /// function (`scene_displacements`).
-fn print_modes(scene: &Scene, prediction: &air2::motion_metrics::ScenarioPrediction, drawn: usize) {
-    use air2::motion_metrics::{JointMode, MetricsConfig, scene_displacements};
+fn print_modes(scene: &Scene, prediction: &air2_metrics::ScenarioPrediction, drawn: usize) {
+    use air2_metrics::{JointMode, MetricsConfig, scene_displacements};
     // The metric's numbers: per mode over every mode returned, the minimum
     // over the first `max_predictions` (6) as the WOMD joint metric takes it.
     let metric = MetricsConfig::default();
@@ -520,7 +520,7 @@ fn print_modes(scene: &Scene, prediction: &air2::motion_metrics::ScenarioPredict
         format!("FDE{at}")
     );
     for (k, m) in prediction.modes.iter().enumerate() {
-        let colour = if k < drawn { air2::picture::mode_colour_name(k) } else { "-" };
+        let colour = if k < drawn { air2_metrics::picture::mode_colour_name(k) } else { "-" };
         println!(
             "{k:>4} {colour:<7} {:>10.4}  {:<24} {:<24} {:>10} {:>10}",
             m.confidence,

@@ -3,11 +3,12 @@
 //!
 //! `ort` is built with `load-dynamic`, so nothing is linked at build time; the
 //! library is loaded here, once. Where it is looked for, in order:
-//! 1. `ORT_DYLIB_PATH` (set for `cargo run`/`cargo test` by
-//!    `.cargo/config.toml`, or by the user to use their own build);
-//! 2. next to the executable, and in `../lib` from it (container layout);
-//! 3. `.ort/` of the source tree this binary was built from (build.rs
-//!    fetches the pinned PyPI wheel there).
+//! 1. `ORT_DYLIB_PATH`, set by the user to use their own build;
+//! 2. next to the executable, and in `../lib` from it (the container's
+//!    layout: `/usr/local/bin/air2` and `/usr/local/lib/`);
+//! 3. where build.rs put the pinned PyPI wheel's library when this binary
+//!    was built (cargo's `OUT_DIR`, under `target/`), which is what
+//!    `cargo run` and `cargo test` use.
 //!
 //! Every failure is an error that says what was tried and how to fix it.
 
@@ -17,17 +18,21 @@ use std::sync::OnceLock;
 use ort::environment::Environment;
 use ort::session::Session;
 
-/// The ONNX Runtime version the project pins (the `onnxruntime` PyPI wheel).
-pub const ORT_VERSION: &str = "1.31.1";
+/// The ONNX Runtime version the project pins (the `onnxruntime` PyPI wheel;
+/// build.rs is where it is written).
+pub const ORT_VERSION: &str = env!("AIR2_ORT_VERSION");
 /// Environment variable that overrides where the library is loaded from.
 pub const DYLIB_ENV: &str = "ORT_DYLIB_PATH";
-const LIB_NAME: &str = "libonnxruntime.so.1.31.1";
+const LIB_NAME: &str = concat!("libonnxruntime.so.", env!("AIR2_ORT_VERSION"));
+/// Where build.rs extracted the library (absent when it could not, or was
+/// told not to with `AIR2_ORT_FETCH=0`).
+const BUILT_LIB: Option<&str> = option_env!("AIR2_ORT_DYLIB");
 
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum RuntimeError {
     #[error(
         "ONNX Runtime {ORT_VERSION} not found (looked at: {tried}); build the project once with network access to PyPI \
-         (build.rs fetches it into .ort/), or set {DYLIB_ENV} to a {LIB_NAME}"
+         (build.rs fetches it into target/), or set {DYLIB_ENV} to a {LIB_NAME}"
     )]
     NotFound { tried: String },
     #[error("{DYLIB_ENV}={path}: no such file; point it at a {LIB_NAME} or unset it")]
@@ -41,15 +46,15 @@ pub enum RuntimeError {
 /// Finds the shared library without loading it.
 pub fn locate() -> Result<PathBuf, RuntimeError> {
     let exe_dir = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf));
-    locate_from(std::env::var_os(DYLIB_ENV), exe_dir, Path::new(env!("CARGO_MANIFEST_DIR")))
+    locate_from(std::env::var_os(DYLIB_ENV), exe_dir, BUILT_LIB.map(Path::new))
 }
 
 /// [`locate`] with its inputs explicit: the override variable's value, the
-/// executable's folder and the source tree.
+/// executable's folder and the library build.rs fetched.
 pub fn locate_from(
     env_value: Option<std::ffi::OsString>,
     exe_dir: Option<PathBuf>,
-    source_dir: &Path,
+    built: Option<&Path>,
 ) -> Result<PathBuf, RuntimeError> {
     if let Some(p) = env_value.filter(|p| !p.is_empty()) {
         let p = PathBuf::from(p);
@@ -60,7 +65,7 @@ pub fn locate_from(
         candidates.push(dir.join(LIB_NAME));
         candidates.push(dir.join("../lib").join(LIB_NAME));
     }
-    candidates.push(source_dir.join(".ort/onnxruntime-1.31.1").join(LIB_NAME));
+    candidates.extend(built.map(Path::to_path_buf));
     candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| RuntimeError::NotFound {
         tried: candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
     })
@@ -117,16 +122,19 @@ mod tests {
 
     #[test]
     fn a_wrong_override_is_reported_as_such() {
-        let err = locate_from(Some("/nonexistent/libonnxruntime.so".into()), None, Path::new("/nowhere")).unwrap_err();
+        let err =
+            locate_from(Some("/nonexistent/libonnxruntime.so".into()), None, Some(Path::new("/nowhere"))).unwrap_err();
         assert!(matches!(err, RuntimeError::EnvPathMissing { .. }));
         assert!(err.to_string().contains("ORT_DYLIB_PATH=/nonexistent/libonnxruntime.so"), "{err}");
     }
 
     #[test]
     fn a_missing_library_lists_every_place_tried() {
-        let err = locate_from(None, Some("/opt/air2/bin".into()), Path::new("/src")).unwrap_err();
+        let built = Path::new("/build/out/onnxruntime").join(LIB_NAME);
+        let err = locate_from(None, Some("/opt/air2/bin".into()), Some(&built)).unwrap_err();
         let msg = err.to_string();
-        for p in ["/opt/air2/bin/libonnxruntime.so.1.31.1", "/opt/air2/bin/../lib/", "/src/.ort/"] {
+        let next_to_exe = format!("/opt/air2/bin/{LIB_NAME}");
+        for p in [next_to_exe.as_str(), "/opt/air2/bin/../lib/", built.to_str().unwrap()] {
             assert!(msg.contains(p), "{msg} lacks {p}");
         }
         assert!(msg.contains("ORT_DYLIB_PATH"), "{msg}");
@@ -136,7 +144,7 @@ mod tests {
     fn the_library_is_found_next_to_the_executable() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join(LIB_NAME), b"").unwrap();
-        assert_eq!(locate_from(None, Some(dir.path().into()), Path::new("/src")).unwrap(), dir.path().join(LIB_NAME));
+        assert_eq!(locate_from(None, Some(dir.path().into()), None).unwrap(), dir.path().join(LIB_NAME));
     }
 
     #[test]

@@ -16,15 +16,15 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use air2::contract::ModelKind;
 use air2::inference::{AirSpec, Backend, InferenceError, JointSpec, OrtBackend, Outputs, Rows, load_backend};
 use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
 use air2::runtime::SessionOptions;
-use air2::scene::Limits;
 use air2::service::batcher::{BatchPolicy, Batcher};
 use air2::service::grpc::State;
 use air2::service::pipeline::{Pipeline, PipelineLimits, Served};
 use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+use air2_core::contract::ModelKind;
+use air2_core::scene::Limits;
 use support::{womd_records, womd_request};
 use tonic::Code;
 use tonic::transport::Channel;
@@ -85,7 +85,7 @@ async fn start(fail_on: usize, policy: BatchPolicy, max_concurrent: usize, max_q
         raster_workers: 4,
         motion_chunk: 8,
         max_motion_agents: 64,
-        max_drawn_pixels: air2::raster::DEFAULT_MAX_DRAWN_PIXELS,
+        max_drawn_pixels: air2_core::raster::DEFAULT_MAX_DRAWN_PIXELS,
     };
     let state = Arc::new(State::default());
     assert!(state.pipeline.set(Arc::new(Pipeline::new(air, vec![joint], limits))).is_ok());

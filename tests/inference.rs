@@ -6,15 +6,15 @@
 
 use std::process::Command;
 
-use air2::anchors::{AnchorSet, K, TypeAnchors};
-use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata, io};
-use air2::features::FEATURE_LEN;
-use air2::frame::AgentFrame;
 use air2::inference::{AirModel, InferenceError, JointModel};
-use air2::onnx::{Dim, GraphBuilder};
-use air2::raster::RasterConfig;
 use air2::runtime::SessionOptions;
-use air2::scene::{FUTURE_STEPS, Limits, Scene};
+use air2_core::anchors::{AnchorSet, K, TypeAnchors};
+use air2_core::contract::{METADATA_KEY, ModelKind, ModelMetadata, io};
+use air2_core::features::FEATURE_LEN;
+use air2_core::frame::AgentFrame;
+use air2_core::raster::RasterConfig;
+use air2_core::scene::{FUTURE_STEPS, Limits, Scene};
+use air2_onnx::{Dim, GraphBuilder};
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/intersections.tfrecord");
 
@@ -62,7 +62,7 @@ fn model(kind: ModelKind) -> Vec<u8> {
     g.output(io::TRAJECTORIES, &traj, &[batch, Dim::Fixed(K as i64), Dim::Fixed(FUTURE_STEPS as i64), Dim::Fixed(2)]);
     let mut meta = ModelMetadata::new(kind, "closed-form", "test", raster, set);
     if kind == ModelKind::Air2 {
-        meta.raster_mode = Some(air2::contract::RasterMode::Green);
+        meta.raster_mode = Some(air2_core::contract::RasterMode::Green);
     }
     g.finish("test", &[(METADATA_KEY, meta.to_json())])
 }
@@ -70,7 +70,7 @@ fn model(kind: ModelKind) -> Vec<u8> {
 #[test]
 fn predictions_decode_exactly() {
     let mut m = AirModel::load(&model(ModelKind::Air), &SessionOptions::default()).unwrap();
-    let scenario = &air2::tfrecord::read_scenarios(FIXTURE).unwrap()[0];
+    let scenario = &air2_core::tfrecord::read_scenarios(FIXTURE).unwrap()[0];
     let scene = Scene::from_womd(scenario, &Limits::default(), "s").unwrap();
     let targets: Vec<usize> = (0..scene.agents.len())
         .filter(|&a| scene.current_state(a).valid && scene.agents[a].agent_type.is_predicted())
@@ -78,7 +78,7 @@ fn predictions_decode_exactly() {
     let out = m.predict(&scene, &targets).unwrap();
     let set = anchors();
     for (p, &a) in out.iter().zip(&targets) {
-        let t = air2::scene::AgentType::PREDICTED.iter().position(|&x| x == scene.agents[a].agent_type).unwrap();
+        let t = air2_core::scene::AgentType::PREDICTED.iter().position(|&x| x == scene.agents[a].agent_type).unwrap();
         let n = set.get(scene.agents[a].agent_type).unwrap().count();
         assert_eq!(p.probabilities.len(), n, "only real anchors");
         let total: f32 = p.probabilities.iter().sum();
@@ -131,7 +131,7 @@ fn joint_logit(t: usize, u: usize, i: usize, j: usize) -> f32 {
     (((i * 5 + j * 3 + t * 7 + u) % 11) as f32 - 5.0) * 0.3
 }
 
-fn joint_model(mode: air2::contract::RasterMode) -> Vec<u8> {
+fn joint_model(mode: air2_core::contract::RasterMode) -> Vec<u8> {
     let set = anchors();
     let raster = RasterConfig::default();
     let mut g = GraphBuilder::new("closed_form_air2");
@@ -177,13 +177,14 @@ fn joint_model(mode: air2::contract::RasterMode) -> Vec<u8> {
 
 #[test]
 fn joint_predictions_average_the_transposed_grids_and_decode_exactly() {
-    use air2::contract::RasterMode;
-    let scenario = &air2::tfrecord::read_scenarios(FIXTURE).unwrap()[0];
+    use air2_core::contract::RasterMode;
+    let scenario = &air2_core::tfrecord::read_scenarios(FIXTURE).unwrap()[0];
     let scene = Scene::from_womd(scenario, &Limits::default(), "s").unwrap();
     let pair = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest").unwrap();
     let set = anchors();
-    let ty =
-        |a: usize| air2::scene::AgentType::PREDICTED.iter().position(|&x| x == scene.agents[a].agent_type).unwrap();
+    let ty = |a: usize| {
+        air2_core::scene::AgentType::PREDICTED.iter().position(|&x| x == scene.agents[a].agent_type).unwrap()
+    };
     let (t0, t1) = (ty(pair[0]), ty(pair[1]));
     let (n0, n1) = (
         set.get(scene.agents[pair[0]].agent_type).unwrap().count(),

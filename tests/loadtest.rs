@@ -1,4 +1,4 @@
-//! `air2::loadtest` and `air2 loadtest` against a fake in-process server,
+//! `air2_loadtest` and `air2 loadtest` against a fake in-process server,
 //! and the WOMD -> snapshot conversion the load tester sends by default.
 //!
 //! The fake answers after a fixed sleep with a fixed-size response and sheds
@@ -13,10 +13,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use air2::loadtest::{self, Load, LoadTestError, Method, Report, RequestOptions, RunConfig, SceneForm, Stop, Workload};
 use air2::proto::air2::v1::{self as api, prediction_service_server as server};
-use air2::scene::{Limits, Scene, State, womd_to_snapshot};
-use air2::tfrecord::read_scenarios;
+use air2_core::scene::{Limits, Scene, State, womd_to_snapshot};
+use air2_core::tfrecord::read_scenarios;
+use air2_loadtest::{
+    self as loadtest, Load, LoadTestError, Method, Report, RequestOptions, RunConfig, SceneForm, Stop, Workload,
+};
 use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status};
@@ -51,7 +53,7 @@ impl Fake {
     }
 
     fn check(&self, scene: Option<&api::SceneInput>, ids: &[i64]) -> Result<(), Status> {
-        let invalid = |e: air2::scene::SceneError| Status::invalid_argument(e.to_string());
+        let invalid = |e: air2_core::scene::SceneError| Status::invalid_argument(e.to_string());
         let parsed = Scene::from_input(scene, &Limits::default(), "scene").map_err(invalid)?;
         parsed.resolve_pair(ids, "agent_ids").map_err(invalid)?;
         let womd = matches!(scene.and_then(|s| s.scene.as_ref()), Some(api::scene_input::Scene::WomdScenario(_)));

@@ -3,10 +3,10 @@
 //! other AIR model, even one whose raster config matches, and names both
 //! models; the shipped pair loads.
 
-use air2::contract::{AirIdentity, ModelKind, ModelMetadata, RasterMode, sha256_hex};
 use air2::inference::{AirSpec, JointSpec};
 use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2, ModelSource, ModelSources, load_pipeline};
 use air2::service::{Config, ServeError};
+use air2_core::contract::{AirIdentity, ModelKind, ModelMetadata, RasterMode, sha256_hex};
 
 fn config() -> Config {
     let mut c = Config::default();

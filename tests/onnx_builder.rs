@@ -3,8 +3,8 @@
 //! stride, padding), ReLU, global average pooling and a linear layer with
 //! burn's [in, out] weight layout.
 
-use air2::onnx::{Dim, GraphBuilder};
 use air2::runtime::{SessionOptions, session_from_memory};
+use air2_onnx::{Dim, GraphBuilder};
 use ort::value::Tensor;
 
 fn rand(n: usize, seed: u32) -> Vec<f32> {

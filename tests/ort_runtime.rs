@@ -1,11 +1,11 @@
 //! ONNX Runtime works end to end: the pinned library loads, and a model we
 //! write with our own ONNX schema (proto/onnx/onnx.proto, through
-//! `air2::onnx`) runs and gives the values computed here independently. This
+//! `air2_onnx`) runs and gives the values computed here independently. This
 //! also proves the schema's field numbers, which the trainer's exporter
 //! relies on.
 
-use air2::onnx::{Dim, GraphBuilder, attr_float};
 use air2::runtime::{SessionOptions, session_from_memory};
+use air2_onnx::{Dim, GraphBuilder, attr_float};
 use ort::value::Tensor;
 
 /// y = relu(alpha * x @ w + b), x: [batch, 3], w: [3, 4], b: [4].

@@ -6,9 +6,9 @@ mod support;
 use std::time::Duration;
 
 use air2::proto::air2::v1 as api;
-use air2::scene::{Limits, Scene};
 use air2::service::ModelSources;
 use air2::service::server::{DEFAULT_AIR, ModelSource};
+use air2_core::scene::{Limits, Scene};
 use support::*;
 use tonic::Code;
 use tonic_health::ServingStatus;
@@ -57,7 +57,7 @@ async fn womd_and_snapshot_round_trips() {
         check_interaction(&r, 6, now);
         // The same scene as the planner's snapshot gets the same answer.
         let scenario = <air2::proto::waymo::Scenario as prost::Message>::decode(&record[..]).unwrap();
-        let snap = air2::scene::womd_to_snapshot(&scenario, "s").unwrap();
+        let snap = air2_core::scene::womd_to_snapshot(&scenario, "s").unwrap();
         let mut req = snapshot_request(snap, r.agent_ids.clone());
         req.options = Some(api::InteractionOptions { num_modes: 0, include_marginals: true });
         let s = client.predict_interaction(req).await.unwrap().into_inner();
@@ -109,10 +109,10 @@ async fn motion_and_model_info() {
     assert_eq!(info.models[1].kind, api::ModelKind::Air2 as i32);
     assert_eq!(info.models[0].model, r.model);
     for m in &info.models {
-        assert_eq!(m.contract_version, air2::contract::CONTRACT_VERSION);
+        assert_eq!(m.contract_version, air2_core::contract::CONTRACT_VERSION);
         assert_eq!(m.raster.as_ref().unwrap().width, 448);
         assert_eq!(m.anchors.iter().map(|a| a.count).collect::<Vec<_>>(), [32, 8, 30]);
-        air2::contract::ModelMetadata::from_json(Some(&m.metadata_json)).unwrap();
+        air2_core::contract::ModelMetadata::from_json(Some(&m.metadata_json)).unwrap();
     }
     server.stop().await.unwrap();
 }
@@ -447,7 +447,7 @@ async fn an_ensemble_of_one_model_twice_answers_like_the_model() {
     assert_eq!(info.models.len(), 3, "AIR and both members");
 
     // Members must agree on what anchor i means.
-    let meta = air2::contract::ModelMetadata::from_json(Some(&info.models[1].metadata_json)).unwrap();
+    let meta = air2_core::contract::ModelMetadata::from_json(Some(&info.models[1].metadata_json)).unwrap();
     let spec = air2::inference::JointSpec::new(meta.clone()).unwrap();
     let mut other = meta.clone();
     other.anchors.pedestrian = other.anchors.vehicle.clone();

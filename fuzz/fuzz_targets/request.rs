@@ -1,5 +1,5 @@
-//! Request path: see `air2::fuzz_checks::request`.
+//! Request path: see `air2_core::fuzz_checks::request`.
 #![no_main]
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
-    air2::fuzz_checks::request(data);
+    air2_core::fuzz_checks::request(data);
 });

@@ -1,5 +1,5 @@
-//! Offline data path: see `air2::fuzz_checks::tfrecord`.
+//! Offline data path: see `air2_core::fuzz_checks::tfrecord`.
 #![no_main]
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
-    air2::fuzz_checks::tfrecord(data);
+    air2_core::fuzz_checks::tfrecord(data);
 });

@@ -1,120 +1,93 @@
-//! Running exported AIR and AIR² models on scenes.
-//!
-//! Split in three so the service can batch across requests and the trainer
-//! and evaluation can call the same code directly:
-//! - pre-processing ([`AirSpec::rows`], [`JointSpec::rows`]): raster,
-//!   features and one-hot types for one request's images, as [`Rows`];
-//! - a [`Backend`] ([`OrtBackend`]) that runs any batch of rows;
-//! - decoding ([`AirSpec::decode`], [`JointSpec::decode`]): masked softmax,
-//!   the joint grid of DESIGN §6 (with the model's fitted temperature and
-//!   collision penalty, `contract::Decoding`), agent frame to world.
-//!
-//! [`AirModel`] and [`JointModel`] chain the three for one scene at a time.
-//! Everything a spec needs comes from the model's metadata (the contract),
-//! never from configuration.
+//! Running exported AIR and AIR² models: the ONNX Runtime [`Backend`]
+//! ([`OrtBackend`]), loading a model's contract with its session, and
+//! [`AirModel`] / [`JointModel`], which chain pre-processing, a backend call
+//! and decoding (`air2_core::tensors`) for one scene at a time (the
+//! trainer's examples and checks; the service batches through its own
+//! pipeline instead). This is the only module that knows ONNX Runtime.
 
-mod batch;
+use ort::session::Session;
+use ort::value::TensorRef;
 
-pub use batch::{Backend, OrtBackend, Outputs, Rows};
+use air2_core::anchors::K;
+use air2_core::contract::{METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
+use air2_core::features::FEATURE_LEN;
+use air2_core::frame::PAIR_KINDS;
+use air2_core::raster::{Raster, Rasterizer};
+use air2_core::scene::Scene;
+use air2_core::tensors::TRAJ_ROW;
+pub use air2_core::tensors::{
+    AirSpec, Backend, InferenceError, JointMode, JointPrediction, JointSpec, Marginal, Outputs, Rerasterized, Rows,
+    joint_grid, ranked_softmax,
+};
 
-use crate::contract::{ContractError, METADATA_KEY, ModelKind, ModelMetadata, RasterMode};
-use crate::features::{FeatureError, agent_features};
-use crate::frame::{AgentFrame, PAIR_KINDS, pair_kind, type_one_hot};
-use crate::raster::{DrawBudget, Raster, RasterError, Rasterizer};
 use crate::runtime::{RuntimeError, SessionOptions, session_from_memory};
-use crate::scene::{FUTURE_STEPS, Scene};
 
-#[derive(Debug, thiserror::Error)]
-pub enum InferenceError {
-    #[error(transparent)]
-    Runtime(#[from] RuntimeError),
-    #[error(transparent)]
-    Contract(#[from] ContractError),
-    #[error("expected an {expected:?} model, the file holds {got:?}")]
-    Kind { expected: ModelKind, got: ModelKind },
-    #[error(transparent)]
-    Raster(#[from] RasterError),
-    #[error(transparent)]
-    Features(#[from] FeatureError),
-    #[error("agent {0} is not of a predicted type")]
-    NotPredicted(i64),
-    #[error("ONNX Runtime: {0}")]
-    Run(String),
-}
-
-/// One agent's marginal prediction, most likely mode first.
-#[derive(Clone, Debug)]
-pub struct Marginal {
-    /// Softmax probability per real anchor, sorted descending.
-    pub probabilities: Vec<f32>,
-    /// Anchor index of each mode (same order).
-    pub anchors: Vec<usize>,
-    /// World-frame trajectories, 80 points each (same order).
-    pub trajectories: Vec<Vec<[f64; 2]>>,
-}
-
-/// One joint outcome of a pair, most likely first.
-#[derive(Clone, Debug)]
-pub struct JointMode {
-    /// Probability under the softmax over all real anchor pairs.
-    pub confidence: f32,
-    /// Anchor of each agent.
-    pub anchors: [usize; 2],
-    /// World-frame trajectory of each agent, 80 points.
-    pub trajectories: [Vec<[f64; 2]>; 2],
-}
-
-#[derive(Clone, Debug)]
-pub struct JointPrediction {
-    pub modes: Vec<JointMode>,
-    /// Each agent's marginal modes (from the joint model's own marginal head).
-    pub marginals: [Marginal; 2],
-}
-
-/// Softmax over the first `n` logits, descending with their indices.
-pub fn ranked_softmax(logits: &[f32], n: usize) -> Vec<(usize, f32)> {
-    let mut out: Vec<(usize, f32)> = softmax(&logits[..n.min(logits.len())]).into_iter().enumerate().collect();
-    out.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-    out
-}
-
-fn softmax(v: &[f32]) -> Vec<f32> {
-    let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let e: Vec<f32> = v.iter().map(|l| (l - m).exp()).collect();
-    let z: f32 = e.iter().sum();
-    e.iter().map(|x| x / z).collect()
-}
-
-/// The joint grid of a pair (DESIGN §6): agent 1's grid transposed and
-/// averaged with agent 0's, over the `n0 x n1` real cells, softmaxed;
-/// returns (probability, i, j) for every cell, most likely first.
-pub fn joint_grid(j0: &[f32], j1: &[f32], k: usize, n0: usize, n1: usize) -> Vec<(f32, usize, usize)> {
-    let mut cells = joint_probabilities(j0, j1, k, n0, n1, 1.0);
-    cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
-    cells
-}
-
-/// [`joint_grid`] in row-major cell order (unsorted), the averaged logits
-/// divided by `temperature`.
-fn joint_probabilities(
-    j0: &[f32],
-    j1: &[f32],
-    k: usize,
-    n0: usize,
-    n1: usize,
-    temperature: f32,
-) -> Vec<(f32, usize, usize)> {
-    let mut cells: Vec<(f32, usize, usize)> = Vec::with_capacity(n0 * n1);
-    for i in 0..n0 {
-        for j in 0..n1 {
-            cells.push(((j0[i * k + j] + j1[j * k + i]) / (2.0 * temperature), i, j));
-        }
+impl From<RuntimeError> for InferenceError {
+    fn from(e: RuntimeError) -> Self {
+        InferenceError::Runtime(e.to_string())
     }
-    let p = softmax(&cells.iter().map(|c| c.0).collect::<Vec<_>>());
-    for (c, p) in cells.iter_mut().zip(p) {
-        c.0 = p;
+}
+
+/// ONNX Runtime session of an exported model.
+pub struct OrtBackend {
+    session: Session,
+    kind: ModelKind,
+}
+
+impl OrtBackend {
+    pub fn new(session: Session, kind: ModelKind) -> Self {
+        Self { session, kind }
     }
-    cells
+}
+
+fn check_len(name: &str, got: usize, want: usize) -> Result<(), InferenceError> {
+    if got == want { Ok(()) } else { Err(InferenceError::Run(format!("input {name}: {got} values, expected {want}"))) }
+}
+
+impl Backend for OrtBackend {
+    fn run(&mut self, rows: &Rows) -> Result<Outputs, InferenceError> {
+        let n = rows.n;
+        check_len(io::IMAGE, rows.image.len(), n * rows.chw)?;
+        check_len(io::FEATURES, rows.features.len(), n * FEATURE_LEN)?;
+        check_len(io::AGENT_TYPE, rows.agent_type.len(), n * 3)?;
+        let err = |e: ort::Error| InferenceError::Run(format!("ONNX Runtime: {e}"));
+        // Views, not copies: a batch of 16 images is 19 MB.
+        let image = TensorRef::from_array_view(([n, 3, rows.height, rows.width], &rows.image[..])).map_err(err)?;
+        let features = TensorRef::from_array_view(([n, FEATURE_LEN], &rows.features[..])).map_err(err)?;
+        let agent_type = TensorRef::from_array_view(([n, 3], &rows.agent_type[..])).map_err(err)?;
+        let outputs = match self.kind {
+            ModelKind::Air => self
+                .session
+                .run(ort::inputs![io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type])
+                .map_err(err)?,
+            ModelKind::Air2 => {
+                check_len(io::PARTNER_TYPE, rows.partner_type.len(), n * 3)?;
+                check_len(io::PAIR_KIND, rows.pair_kind.len(), n * PAIR_KINDS)?;
+                let partner = TensorRef::from_array_view(([n, 3], &rows.partner_type[..])).map_err(err)?;
+                let kind = TensorRef::from_array_view(([n, PAIR_KINDS], &rows.pair_kind[..])).map_err(err)?;
+                self.session
+                    .run(ort::inputs![
+                        io::IMAGE => image,
+                        io::FEATURES => features,
+                        io::AGENT_TYPE => agent_type,
+                        io::PARTNER_TYPE => partner,
+                        io::PAIR_KIND => kind,
+                    ])
+                    .map_err(err)?
+            }
+        };
+        let take = |name: &str, want: usize| -> Result<Vec<f32>, InferenceError> {
+            let (_, v) = outputs[name].try_extract_tensor::<f32>().map_err(err)?;
+            check_len(name, v.len(), want)?;
+            Ok(v.to_vec())
+        };
+        Ok(Outputs {
+            n,
+            logits: take(io::LOGITS, n * K)?,
+            trajectories: take(io::TRAJECTORIES, n * TRAJ_ROW)?,
+            joint_logits: if self.kind == ModelKind::Air2 { take(io::JOINT_LOGITS, n * K * K)? } else { Vec::new() },
+        })
+    }
 }
 
 /// Reads an exported model's contract and opens its session.
@@ -137,307 +110,6 @@ pub fn read_metadata(bytes: &[u8], opts: &SessionOptions) -> Result<ModelMetadat
     let session = session_from_memory(bytes, opts)?;
     let json = session.metadata().map_err(|e| InferenceError::Run(e.to_string()))?.custom(METADATA_KEY);
     Ok(ModelMetadata::from_json(json.as_deref())?)
-}
-
-/// Most joint cells checked for collisions per pair; the rest (only reached
-/// when nearly every likely pair collides) keep their order unchecked, so a
-/// degenerate scene costs at most this many path tests.
-const COLLISION_CHECKS: usize = 256;
-
-/// The metric's 2 Hz steps (t = 0.5, 1.0 … 8.0 s), where collisions count.
-fn collision_steps() -> impl Iterator<Item = usize> {
-    (4..FUTURE_STEPS).step_by(5)
-}
-
-/// The `num_modes` best of `cells` (sorted by descending probability) after
-/// multiplying the confidence of every cell for which `collides(i, j)` by
-/// `penalty` (DESIGN §6 plus `contract::Decoding`). Exact within the first
-/// [`COLLISION_CHECKS`] cells: a penalty only lowers a score, so once
-/// `num_modes` scores beat the next cell's probability nothing further can
-/// enter.
-fn rank_with_penalty(
-    cells: &[(f32, usize, usize)],
-    num_modes: usize,
-    penalty: f32,
-    mut collides: impl FnMut(usize, usize) -> bool,
-) -> Vec<(f32, usize, usize)> {
-    if penalty >= 1.0 || num_modes == 0 {
-        return cells.iter().take(num_modes).copied().collect();
-    }
-    let mut ranked: Vec<(f32, usize, usize)> = Vec::new();
-    for (checked, &(p, i, j)) in cells.iter().enumerate() {
-        let settled = ranked.len() >= num_modes && ranked[num_modes - 1].0 >= p;
-        if settled {
-            break;
-        }
-        let score = if checked < COLLISION_CHECKS && collides(i, j) { p * penalty } else { p };
-        // Insert after equal scores: ties keep the grid's order.
-        let at = ranked.partition_point(|r| r.0 >= score);
-        ranked.insert(at, (score, i, j));
-    }
-    ranked.truncate(num_modes);
-    ranked
-}
-
-fn world_trajectory(frame: &AgentFrame, flat: &[f32]) -> Vec<[f64; 2]> {
-    (0..FUTURE_STEPS).map(|t| frame.to_world([flat[2 * t], flat[2 * t + 1]])).collect()
-}
-
-fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
-    let agent = &scene.agents[a];
-    type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
-}
-
-/// The rasterizer of a model's contract, once its kind is the expected one.
-fn rasterizer_for(metadata: &ModelMetadata, expected: ModelKind) -> Result<Rasterizer, InferenceError> {
-    if metadata.kind != expected {
-        return Err(InferenceError::Kind { expected, got: metadata.kind });
-    }
-    Ok(Rasterizer::new(metadata.raster.clone())?)
-}
-
-/// Pre- and post-processing of an AIR (marginal) model, from its contract.
-pub struct AirSpec {
-    pub metadata: ModelMetadata,
-    rasterizer: Rasterizer,
-}
-
-impl AirSpec {
-    pub fn new(metadata: ModelMetadata) -> Result<Self, InferenceError> {
-        let rasterizer = rasterizer_for(&metadata, ModelKind::Air)?;
-        Ok(Self { metadata, rasterizer })
-    }
-
-    pub fn rasterizer(&self) -> &Rasterizer {
-        &self.rasterizer
-    }
-
-    /// The rows of `agents`' base images, and the images themselves (the
-    /// re-rasterized AIR² input draws on top of them).
-    pub fn rows(&self, scene: &Scene, agents: &[usize]) -> Result<(Rows, Vec<Raster>), InferenceError> {
-        self.rows_within(scene, agents, &DrawBudget::unlimited())
-    }
-
-    /// [`AirSpec::rows`] within a drawing budget per image (the server's).
-    pub fn rows_within(
-        &self,
-        scene: &Scene,
-        agents: &[usize],
-        budget: &DrawBudget,
-    ) -> Result<(Rows, Vec<Raster>), InferenceError> {
-        let c = self.rasterizer.config();
-        let mut rows = Rows::new(c.height as usize, c.width as usize);
-        rows.image = vec![0f32; agents.len() * rows.chw];
-        let mut images = Vec::with_capacity(agents.len());
-        for (k, &a) in agents.iter().enumerate() {
-            let t = one_hot(scene, a)?;
-            let img = self.rasterizer.render_within(scene, a, None, budget)?;
-            img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
-            images.push(img);
-            rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
-            rows.agent_type.extend_from_slice(&t);
-        }
-        rows.n = agents.len();
-        Ok((rows, images))
-    }
-
-    /// Decodes `out` (the rows of `agents`, in order).
-    pub fn decode(&self, scene: &Scene, agents: &[usize], out: &Outputs) -> Vec<Marginal> {
-        agents
-            .iter()
-            .enumerate()
-            .map(|(row, &a)| {
-                let frame = AgentFrame::new(&scene.current_state(a));
-                let count = self.metadata.anchors.get(scene.agents[a].agent_type).map_or(0, |h| h.count());
-                let ranked = ranked_softmax(out.row_logits(row), count);
-                Marginal {
-                    probabilities: ranked.iter().map(|r| r.1).collect(),
-                    anchors: ranked.iter().map(|r| r.0).collect(),
-                    trajectories: ranked
-                        .iter()
-                        .map(|&(m, _)| world_trajectory(&frame, out.row_trajectory(row, m)))
-                        .collect(),
-                }
-            })
-            .collect()
-    }
-}
-
-/// The re-rasterized input of a pair: each agent's base image and each
-/// agent's predicted future (80 world points), drawn on the other's image.
-pub type Rerasterized<'a> = (&'a [Raster], [&'a [[f64; 2]]; 2]);
-
-/// Pre- and post-processing of an AIR² (joint) model, from its contract.
-pub struct JointSpec {
-    pub metadata: ModelMetadata,
-    rasterizer: Rasterizer,
-}
-
-impl JointSpec {
-    pub fn new(metadata: ModelMetadata) -> Result<Self, InferenceError> {
-        let rasterizer = rasterizer_for(&metadata, ModelKind::Air2)?;
-        Ok(Self { metadata, rasterizer })
-    }
-
-    pub fn raster_mode(&self) -> RasterMode {
-        self.metadata.raster_mode.unwrap_or(RasterMode::Green)
-    }
-
-    /// Checks that `air` can draw the partners of this model's inputs: the
-    /// same raster config and, given `air_sha256` (`contract::sha256_hex` of
-    /// the AIR model's .onnx file), the very AIR model that drew this
-    /// model's training images (`ModelMetadata::check_partner_air`). The
-    /// server always gives the digest; `JointModel::load` holds no file
-    /// bytes of its AIR model and checks the raster config only.
-    pub fn check_air(&self, air: Option<&AirSpec>, air_sha256: Option<&str>) -> Result<(), InferenceError> {
-        if self.raster_mode() != RasterMode::Rerasterized {
-            return Ok(());
-        }
-        let mismatch = |m: &str| Err(InferenceError::Contract(ContractError::Mismatch(m.into())));
-        match air {
-            None => mismatch("a re-rasterized AIR² model needs its AIR model to draw partners"),
-            Some(a) if a.metadata.raster != self.metadata.raster => {
-                mismatch("the AIR and AIR² models were trained with different raster configs")
-            }
-            Some(a) => match air_sha256 {
-                Some(sha) => Ok(self.metadata.check_partner_air(&a.metadata, sha)?),
-                None => Ok(()),
-            },
-        }
-    }
-
-    /// Checks that `other` can be averaged with this model (an ensemble):
-    /// same raster, raster mode and anchors, so anchor i means the same.
-    pub fn check_ensemble(&self, other: &ModelMetadata) -> Result<(), InferenceError> {
-        let m = &self.metadata;
-        if other.raster != m.raster
-            || other.raster_mode != m.raster_mode
-            || other.anchors != m.anchors
-            || other.decoding != m.decoding
-        {
-            return Err(InferenceError::Contract(ContractError::Mismatch(format!(
-                "ensemble member {} {} differs from {} {} in raster config, raster mode, anchors or decoding",
-                other.name, other.version, m.name, m.version
-            ))));
-        }
-        Ok(())
-    }
-
-    /// The two rows of `pair` (agent 0's image first). Green mode draws the
-    /// partner green; re-rasterized mode draws `overlay[k]`, the partner's
-    /// predicted future, on `bases[k]`, agent k's base image.
-    pub fn rows(
-        &self,
-        scene: &Scene,
-        pair: [usize; 2],
-        rerasterized: Option<Rerasterized<'_>>,
-    ) -> Result<Rows, InferenceError> {
-        self.rows_within(scene, pair, rerasterized, &DrawBudget::unlimited())
-    }
-
-    /// [`JointSpec::rows`] within a drawing budget per image (the server's).
-    pub fn rows_within(
-        &self,
-        scene: &Scene,
-        pair: [usize; 2],
-        rerasterized: Option<Rerasterized<'_>>,
-        budget: &DrawBudget,
-    ) -> Result<Rows, InferenceError> {
-        let c = self.rasterizer.config();
-        let mut rows = Rows::new(c.height as usize, c.width as usize);
-        rows.image = vec![0f32; 2 * rows.chw];
-        for k in 0..2 {
-            let (a, b) = (pair[k], pair[1 - k]);
-            let img = match rerasterized {
-                Some((bases, futures)) => {
-                    self.rasterizer.overlay_within(&bases[k], scene, a, futures[1 - k], budget)?
-                }
-                None => self.rasterizer.render_within(scene, a, Some(b), budget)?,
-            };
-            img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
-            rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
-            rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
-            rows.partner_type.extend_from_slice(&one_hot(scene, b)?);
-            let mut pk = [0f32; PAIR_KINDS];
-            pk[pair_kind(scene, a, b)] = 1.0;
-            rows.pair_kind.extend_from_slice(&pk);
-        }
-        rows.n = 2;
-        Ok(rows)
-    }
-
-    /// Decodes the outputs of one or more models (an ensemble: joint and
-    /// marginal probabilities and each anchor's trajectory are averaged over
-    /// the models) for `pair`, keeping the `num_modes` best joint modes
-    /// under the model's `decoding` (temperature, collision penalty).
-    pub fn decode(&self, scene: &Scene, pair: [usize; 2], outs: &[Outputs], num_modes: usize) -> JointPrediction {
-        let k_all = self.metadata.num_anchors;
-        let decoding = self.metadata.decoding;
-        let counts = pair.map(|a| self.metadata.anchors.get(scene.agents[a].agent_type).map_or(0, |h| h.count()));
-        let frames = pair.map(|a| AgentFrame::new(&scene.current_state(a)));
-        let m = outs.len() as f32;
-        // Mean over models of each anchor's agent-frame trajectory, in world
-        // coordinates: every one is needed (the marginals list them all).
-        let trajectories: [Vec<Vec<[f64; 2]>>; 2] = std::array::from_fn(|row| {
-            (0..counts[row])
-                .map(|anchor| {
-                    let mut acc = vec![0f32; FUTURE_STEPS * 2];
-                    for o in outs {
-                        for (s, v) in acc.iter_mut().zip(o.row_trajectory(row, anchor)) {
-                            *s += v / m;
-                        }
-                    }
-                    world_trajectory(&frames[row], &acc)
-                })
-                .collect()
-        });
-        let mut cells = vec![(0f32, 0usize, 0usize); counts[0] * counts[1]];
-        for o in outs {
-            for (acc, c) in cells.iter_mut().zip(joint_probabilities(
-                o.row_joint(0),
-                o.row_joint(1),
-                k_all,
-                counts[0],
-                counts[1],
-                decoding.temperature,
-            )) {
-                *acc = (acc.0 + c.0 / m, c.1, c.2);
-            }
-        }
-        cells.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
-        let sizes = pair.map(|a| {
-            let s = scene.current_state(a);
-            (f64::from(s.length), f64::from(s.width))
-        });
-        let ranked = rank_with_penalty(&cells, num_modes, decoding.collision_penalty, |i, j| {
-            let (a, b) = (&trajectories[0][i], &trajectories[1][j]);
-            crate::motion_metrics::paths_overlap(a, sizes[0], b, sizes[1], collision_steps())
-        });
-        let modes = ranked
-            .iter()
-            .map(|&(p, i, j)| JointMode {
-                confidence: p,
-                anchors: [i, j],
-                trajectories: [trajectories[0][i].clone(), trajectories[1][j].clone()],
-            })
-            .collect();
-        let marginal = |row: usize| {
-            let mut p = vec![0f32; counts[row]];
-            for o in outs {
-                for (acc, v) in p.iter_mut().zip(softmax(&o.row_logits(row)[..counts[row]])) {
-                    *acc += v / m;
-                }
-            }
-            let mut ranked: Vec<(usize, f32)> = p.into_iter().enumerate().collect();
-            ranked.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-            Marginal {
-                probabilities: ranked.iter().map(|r| r.1).collect(),
-                anchors: ranked.iter().map(|r| r.0).collect(),
-                trajectories: ranked.iter().map(|r| trajectories[row][r.0].clone()).collect(),
-            }
-        };
-        JointPrediction { modes, marginals: [marginal(0), marginal(1)] }
-    }
 }
 
 /// An exported AIR model with its session: [`AirSpec`] + [`OrtBackend`].
@@ -473,7 +145,7 @@ impl AirModel {
     }
 }
 
-/// AIR² as the service runs it (DESIGN §8): in green mode one joint pass;
+/// AIR² as the service runs it (docs/method.md §8.1): in green mode one joint pass;
 /// in re-rasterized mode an AIR pass first, whose top-1 futures are drawn
 /// into each other's images.
 pub struct JointModel {
@@ -509,67 +181,5 @@ impl JointModel {
         };
         let out = self.backend.run(&rows)?;
         Ok(self.spec.decode(scene, pair, &[out], num_modes))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn ranked_softmax_ignores_padding_and_sorts() {
-        let r = ranked_softmax(&[0.0, 2.0, 1.0, 100.0], 3);
-        assert_eq!(r.iter().map(|x| x.0).collect::<Vec<_>>(), [1, 2, 0]);
-        let s: f32 = r.iter().map(|x| x.1).sum();
-        assert!((s - 1.0).abs() < 1e-6);
-        assert!(r[0].1 > r[1].1 && r[1].1 > r[2].1);
-    }
-
-    #[test]
-    fn opposite_joint_grids_average_to_even_odds() {
-        // Two "models" over a 1 x 2 grid with opposite preferences: their
-        // ensemble's probabilities (the mean) are even.
-        let k = crate::anchors::K;
-        let mk = |bias: f32| {
-            let mut o = Outputs {
-                n: 2,
-                logits: vec![0.0; 2 * k],
-                trajectories: vec![bias; 2 * k * FUTURE_STEPS * 2],
-                joint_logits: vec![0.0; 2 * k * k],
-            };
-            o.joint_logits[1] = bias; // agent 0's (0, 1)
-            o
-        };
-        let (a, b) = (mk(2.0), mk(-2.0));
-        let pa = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2, 1.0);
-        let pb = joint_probabilities(b.row_joint(0), b.row_joint(1), k, 1, 2, 1.0);
-        assert!(pa[1].0 > 0.6 && pb[1].0 < 0.4);
-        assert!(((pa[1].0 + pb[1].0) / 2.0 - 0.5).abs() < 1e-6);
-        // A temperature flattens (above 1) or sharpens (below 1) the grid.
-        let hot = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2, 4.0);
-        let cold = joint_probabilities(a.row_joint(0), a.row_joint(1), k, 1, 2, 0.25);
-        assert!(hot[1].0 > 0.5 && hot[1].0 < pa[1].0 && cold[1].0 > pa[1].0, "{hot:?} {pa:?} {cold:?}");
-    }
-
-    #[test]
-    fn colliding_pairs_rank_below_ones_that_pass() {
-        let cells = [(0.4, 0, 0), (0.3, 0, 1), (0.2, 1, 0), (0.1, 1, 1)];
-        // Off: the grid's order, nothing checked.
-        let off = rank_with_penalty(&cells, 3, 1.0, |_, _| panic!("not checked when off"));
-        assert_eq!(off, cells[..3]);
-        // (0, 0) collides: at penalty 0.4 it scores 0.16, below (0, 1) and
-        // (1, 0).
-        let mut checked = Vec::new();
-        let r = rank_with_penalty(&cells, 2, 0.4, |i, j| {
-            checked.push((i, j));
-            (i, j) == (0, 0)
-        });
-        assert_eq!(r, [(0.3, 0, 1), (0.2, 1, 0)]);
-        assert_eq!(checked, [(0, 0), (0, 1), (1, 0)], "(1, 1) at 0.1 cannot enter the top 2");
-        assert!(rank_with_penalty(&cells, 0, 0.5, |_, _| true).is_empty());
-        // Every pair collides: the order is kept, scaled.
-        let all = rank_with_penalty(&cells, 4, 0.1, |_, _| true);
-        assert_eq!(all.iter().map(|c| (c.1, c.2)).collect::<Vec<_>>(), [(0, 0), (0, 1), (1, 0), (1, 1)]);
-        assert!((all[0].0 - 0.04).abs() < 1e-7);
     }
 }

@@ -13,7 +13,7 @@
 //! Otherwise a request waits, up to the hard `server.max_queue_wait_ms` if
 //! one is set.
 //!
-//! Why this rule (measured, README "What we guarantee"):
+//! Why this rule (measured, docs/reliability.md#how-the-defaults-were-chosen):
 //! - A fixed 10 ms wait limit kept the served p99 near 2x the unloaded p99
 //!   at 4x overload but shed 0.4% of requests at 70% load, from ordinary
 //!   latency spikes; shedding as soon as the queue stood still shed 0.3%.
@@ -30,7 +30,7 @@
 //!   like an overload: its answers would be later still. Injected dips
 //!   (`scripts/reliability.py --dip-every`, two busy loops for 2 s) were
 //!   ridden out in 2 of 13 with the old rule, 2 of 8 with a depth of 16
-//!   and 12 of 21 with 32 (README "Dips in capacity"); a dip that does
+//!   and 12 of 21 with 32 (docs/reliability.md#dips-in-capacity); a dip that does
 //!   pass the depth sheds more than before, since the queue is longer.
 //! - The span is needed to switch shedding off too: CoDel's decision at the
 //!   start of each wait flipped off whenever one waiter was lucky, the queue

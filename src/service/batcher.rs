@@ -202,9 +202,9 @@ fn concat(jobs: &[Job]) -> Rows {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::anchors::K;
-    use crate::features::FEATURE_LEN;
     use crate::inference::InferenceError;
+    use air2_core::anchors::K;
+    use air2_core::features::FEATURE_LEN;
     use std::sync::{Arc, Mutex};
 
     /// Echoes each row's first feature into its first logit; records batch

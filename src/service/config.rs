@@ -1,5 +1,5 @@
 //! The service's configuration: defaults (here, documented key by key in the
-//! README) < a TOML file (`--config air2.toml`) < environment variables
+//! docs/service.md) < a TOML file (`--config air2.toml`) < environment variables
 //! (`AIR2__SERVER__ADDR=0.0.0.0:50051`, `AIR2__BATCHING__ENABLED=false`,
 //! lists comma-separated) < command-line flags. Loaded with the `config`
 //! crate; unknown keys are errors, so a typo never silently does nothing.
@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::scene::{HISTORY_STEPS, Limits};
+use air2_core::scene::{HISTORY_STEPS, Limits};
 
 const KIB: usize = 1 << 10;
 const MIB: usize = 1 << 20;
@@ -253,7 +253,7 @@ pub struct BatchingConfig {
 
 impl Default for BatchingConfig {
     /// Off by default: on this project's 2-core CPU batching lowered
-    /// throughput (README, "Service benchmarks"); ONNX Runtime already uses
+    /// throughput (docs/benchmarks.md#batching); ONNX Runtime already uses
     /// every core for one pair. Turn it on for accelerators or many cores.
     fn default() -> Self {
         Self { enabled: false, max_batch_size: 8, max_batch_delay_us: 0 }

@@ -5,7 +5,7 @@
 //!   (the API, status codes), [`server`] (start-up, health, reflection,
 //!   TLS, graceful shutdown), [`telemetry`] (Prometheus metrics, logs);
 //! - core: [`pipeline`] (admission control, raster workers, the stages of
-//!   DESIGN §8), [`admission`] (how long a request may wait for a slot) and
+//!   docs/method.md §8), [`admission`] (how long a request may wait for a slot) and
 //!   [`batcher`] (dynamic batching per model on its own task);
 //! - backend: `inference::Backend` (ONNX Runtime sessions).
 //!

@@ -1,5 +1,5 @@
 //! The core of the service: one request in, one response out, through the
-//! stages of DESIGN §8. Admission control first (a bounded queue in front of
+//! stages of docs/method.md §8 (the service side: ARCHITECTURE.md). Admission control first (a bounded queue in front of
 //! a bounded number of requests in the pipeline; beyond it
 //! RESOURCE_EXHAUSTED at once), then decoding, validation and
 //! rasterization on a bounded pool of blocking threads, then the models'
@@ -23,27 +23,23 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use prost::Message;
 use tokio::sync::Semaphore;
 
-use crate::cancel::Cancel;
-use crate::raster::{DrawBudget, RasterError};
+use air2_core::cancel::Cancel;
+use air2_core::prepare::{
+    PrepareError, PreparedInteraction, PreparedMotion, prepare_interaction, prepare_motion, rerasterize,
+};
+use air2_core::raster::{DrawBudget, RasterError};
 
-use crate::anchors::K;
-use crate::contract::{ModelKind, ModelMetadata, RasterMode};
-use crate::inference::{AirSpec, InferenceError, JointPrediction, JointSpec, Marginal, Outputs, Rows};
+use crate::inference::{AirSpec, InferenceError, JointPrediction, JointSpec, Marginal, Outputs};
 use crate::proto::air2::v1 as api;
-use crate::scene::{AgentType, Limits, Scene, SceneError};
+use air2_core::contract::{ModelKind, ModelMetadata, RasterMode};
+use air2_core::scene::{AgentType, Limits, Scene, SceneError};
 
 use super::admission::{QueueWait, Rule};
 use super::batcher::{BatchError, Batcher};
 use super::codec::Encoded;
 use super::telemetry;
-
-/// Largest `options.num_modes`.
-pub const MAX_JOINT_MODES: u32 = 64;
-/// Joint modes when the request says 0.
-pub const DEFAULT_JOINT_MODES: u32 = 6;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -89,6 +85,18 @@ impl From<InferenceError> for PipelineError {
                 PipelineError::InvalidField { field: "scene.map_features", reason: e.to_string() }
             }
             other => PipelineError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<PrepareError> for PipelineError {
+    fn from(e: PrepareError) -> Self {
+        match e {
+            PrepareError::Invalid(e) => PipelineError::Invalid(e),
+            PrepareError::InvalidField { field, reason } => PipelineError::InvalidField { field, reason },
+            PrepareError::Decode(e) => PipelineError::Decode(e),
+            PrepareError::Cancelled => PipelineError::Cancelled,
+            PrepareError::Inference(e) => e.into(),
         }
     }
 }
@@ -163,142 +171,6 @@ impl Drop for Queued {
     fn drop(&mut self) {
         metrics::gauge!("air2_queued_requests").decrement(1.0);
     }
-}
-
-/// The CPU stage of an interaction request, before any model runs.
-pub struct PreparedInteraction {
-    pub scene: Scene,
-    pub pair: [usize; 2],
-    pub num_modes: usize,
-    pub include_marginals: bool,
-    /// AIR rows of both agents (re-rasterized mode) or the AIR² rows (green).
-    pub rows: Rows,
-    /// Both agents' base images (re-rasterized mode), else empty.
-    pub bases: Vec<crate::raster::Raster>,
-}
-
-/// Counts (`scene::wire`) and decodes a request's bytes.
-fn decode<M: Message + Default>(bytes: &[u8], limits: &Limits) -> Result<M, PipelineError> {
-    crate::scene::wire::check_request(bytes, limits)?;
-    M::decode(bytes).map_err(|e| PipelineError::Decode(e.to_string()))
-}
-
-fn check_cancel(budget: &DrawBudget) -> Result<(), PipelineError> {
-    if budget.cancel.as_ref().is_some_and(Cancel::is_cancelled) { Err(PipelineError::Cancelled) } else { Ok(()) }
-}
-
-/// Counts, decodes, validates and rasterizes an interaction request (its
-/// wire bytes): everything a client's bytes reach before inference. Pure
-/// and synchronous, so the fuzz targets (`fuzz/`) drive exactly what the
-/// server runs.
-pub fn prepare_interaction(
-    bytes: &[u8],
-    air: &AirSpec,
-    joint: &JointSpec,
-    limits: &Limits,
-    budget: &DrawBudget,
-) -> Result<PreparedInteraction, PipelineError> {
-    let req: api::PredictInteractionRequest = decode(bytes, limits)?;
-    let num_modes = match req.options.as_ref().map_or(0, |o| o.num_modes) {
-        0 => DEFAULT_JOINT_MODES,
-        n if n > MAX_JOINT_MODES => {
-            return Err(PipelineError::InvalidField {
-                field: "options.num_modes",
-                reason: format!("must be at most {MAX_JOINT_MODES}, got {n}"),
-            });
-        }
-        n => n,
-    } as usize;
-    let include_marginals = req.options.as_ref().is_some_and(|o| o.include_marginals);
-    let scene = Scene::from_input(req.scene.as_ref(), limits, "scene")?;
-    check_cancel(budget)?;
-    let pair = if req.agent_ids.is_empty() && !scene.objects_of_interest.is_empty() {
-        scene.resolve_pair(&scene.objects_of_interest, "scene.womd_scenario.objects_of_interest")?
-    } else {
-        scene.resolve_pair(&req.agent_ids, "agent_ids")?
-    };
-    let (rows, bases) = if joint.raster_mode() == RasterMode::Rerasterized {
-        air.rows_within(&scene, &pair, budget)?
-    } else {
-        (joint.rows_within(&scene, pair, None, budget)?, Vec::new())
-    };
-    Ok(PreparedInteraction { scene, pair, num_modes, include_marginals, rows, bases })
-}
-
-/// The AIR² rows of a re-rasterized pair: each agent's base image with the
-/// partner's top-1 AIR future (from `air_out`) drawn on.
-pub fn rerasterize(
-    air: &AirSpec,
-    joint: &JointSpec,
-    scene: &Scene,
-    pair: [usize; 2],
-    bases: &[crate::raster::Raster],
-    air_out: &Outputs,
-    budget: &DrawBudget,
-) -> Result<Rows, PipelineError> {
-    check_cancel(budget)?;
-    let m = air.decode(scene, &pair, air_out);
-    let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
-    Ok(joint.rows_within(scene, pair, Some((bases, futures)), budget)?)
-}
-
-/// A motion request made ready for inference.
-pub struct PreparedMotion {
-    pub scene: Scene,
-    pub targets: Vec<usize>,
-    /// AIR rows of the targets in chunks of `chunk` images.
-    pub chunks: Vec<Rows>,
-    pub max_modes: usize,
-}
-
-/// Counts, decodes, validates and rasterizes a motion request (its wire
-/// bytes): the scene, the agents to predict and their AIR rows in chunks of
-/// `chunk` images.
-pub fn prepare_motion(
-    bytes: &[u8],
-    air: &AirSpec,
-    limits: &Limits,
-    max_agents: usize,
-    chunk: usize,
-    budget: &DrawBudget,
-) -> Result<PreparedMotion, PipelineError> {
-    let req: api::PredictMotionRequest = decode(bytes, limits)?;
-    if req.max_modes as usize > K {
-        return Err(PipelineError::InvalidField {
-            field: "max_modes",
-            reason: format!("must be at most {K}, got {}", req.max_modes),
-        });
-    }
-    if req.agent_ids.len() > max_agents {
-        return Err(PipelineError::InvalidField {
-            field: "agent_ids",
-            reason: format!("at most {max_agents} agents per request, got {}", req.agent_ids.len()),
-        });
-    }
-    let max_modes = if req.max_modes == 0 { K } else { req.max_modes as usize };
-    let scene = Scene::from_input(req.scene.as_ref(), limits, "scene")?;
-    check_cancel(budget)?;
-    let targets = if req.agent_ids.is_empty() && !scene.tracks_to_predict.is_empty() {
-        scene.resolve_targets(&scene.tracks_to_predict, "scene.womd_scenario.tracks_to_predict")?
-    } else if req.agent_ids.is_empty() {
-        return Err(PipelineError::InvalidField {
-            field: "agent_ids",
-            reason: "must name at least one agent (or send a WOMD scenario with tracks_to_predict)".into(),
-        });
-    } else {
-        scene.resolve_targets(&req.agent_ids, "agent_ids")?
-    };
-    if targets.len() > max_agents {
-        return Err(PipelineError::InvalidField {
-            field: "scene.womd_scenario.tracks_to_predict",
-            reason: format!("at most {max_agents} agents per request, got {}", targets.len()),
-        });
-    }
-    let mut chunks = Vec::new();
-    for c in targets.chunks(chunk.max(1)) {
-        chunks.push(air.rows_within(&scene, c, budget)?.0);
-    }
-    Ok(PreparedMotion { scene, targets, chunks, max_modes })
 }
 
 impl Pipeline {
@@ -400,7 +272,7 @@ impl Pipeline {
         let budget = self.budget(&cancel);
         let prepared = self
             .blocking("raster", &slot, &cancel, move || {
-                prepare_interaction(req.bytes(), &air, &joint, &scene_limits, &budget)
+                Ok(prepare_interaction(req.bytes(), &air, &joint, &scene_limits, &budget)?)
             })
             .await?;
         let PreparedInteraction { scene, pair, num_modes, include_marginals, rows, bases } = prepared;
@@ -411,7 +283,7 @@ impl Pipeline {
             let (air, joint, scene) = (self.air.spec.clone(), self.joint[0].spec.clone(), scene.clone());
             let budget = self.budget(&cancel);
             self.blocking("raster", &slot, &cancel, move || {
-                rerasterize(&air, &joint, &scene, pair, &bases, &out, &budget)
+                Ok(rerasterize(&air, &joint, &scene, pair, &bases, &out, &budget)?)
             })
             .await?
         } else {
@@ -459,7 +331,7 @@ impl Pipeline {
         let budget = self.budget(&cancel);
         let prepared = self
             .blocking("raster", &slot, &cancel, move || {
-                prepare_motion(req.bytes(), &air, &scene_limits, max_agents, chunk, &budget)
+                Ok(prepare_motion(req.bytes(), &air, &scene_limits, max_agents, chunk, &budget)?)
             })
             .await?;
         let PreparedMotion { scene, targets, chunks, max_modes } = prepared;

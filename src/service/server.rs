@@ -17,9 +17,9 @@ use tokio::net::TcpListener;
 use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 use tonic_health::ServingStatus;
 
-use crate::contract::ModelKind;
 use crate::inference::{AirSpec, Backend, InferenceError, JointSpec, Rows, load_backend};
 use crate::runtime::SessionOptions;
+use air2_core::contract::ModelKind;
 
 use super::batcher::{BatchPolicy, Batcher};
 use super::config::Config;
@@ -109,7 +109,7 @@ fn warm_up(backend: &mut dyn Backend, height: usize, width: usize, joint: bool) 
     let mut rows = Rows::new(height, width);
     rows.n = 2;
     rows.image = vec![0.0; 2 * rows.chw];
-    rows.features = vec![0.0; 2 * crate::features::FEATURE_LEN];
+    rows.features = vec![0.0; 2 * air2_core::features::FEATURE_LEN];
     rows.agent_type = [1.0, 0.0, 0.0].repeat(2);
     if joint {
         rows.partner_type = [1.0, 0.0, 0.0].repeat(2);
@@ -124,7 +124,7 @@ fn open(
     source: &ModelSource,
     kind: ModelKind,
     cfg: &Config,
-) -> Result<(crate::contract::ModelMetadata, Sessions), ServeError> {
+) -> Result<(air2_core::contract::ModelMetadata, Sessions), ServeError> {
     let err = |error| ServeError::Model { source_name: source.name.clone(), error };
     let opts = SessionOptions { intra_threads: cfg.intra_threads(), spinning: cfg.models.spinning };
     let mut metadata = None;
@@ -159,7 +159,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
         let err = |error| ServeError::Model { source_name: source.name.clone(), error };
         let (meta, sessions) = open(source, ModelKind::Air2, cfg)?;
         let spec = JointSpec::new(meta).map_err(err)?;
-        spec.check_air(Some(&air_spec), Some(&crate::contract::sha256_hex(&sources.air.bytes))).map_err(err)?;
+        spec.check_air(Some(&air_spec), Some(&air2_core::contract::sha256_hex(&sources.air.bytes))).map_err(err)?;
         if let Some(first) = joint.first() {
             first.spec.check_ensemble(&spec.metadata).map_err(err)?;
         }
@@ -188,7 +188,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
         let role = if m.kind == ModelKind::Air { "marginal" } else { "joint" };
         let mode = m
             .raster_mode
-            .map_or("none", |r| if r == crate::contract::RasterMode::Green { "green" } else { "rerasterized" });
+            .map_or("none", |r| if r == air2_core::contract::RasterMode::Green { "green" } else { "rerasterized" });
         metrics::gauge!("air2_model_info", "role" => role, "name" => m.name.clone(), "version" => m.version.clone(),
             "raster_mode" => mode)
         .set(1.0);

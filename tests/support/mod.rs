@@ -94,7 +94,7 @@ impl TestServer {
 
 /// The fixture's serialized WOMD scenarios.
 pub fn womd_records() -> Vec<Vec<u8>> {
-    air2::tfrecord::RecordReader::open(FIXTURE).unwrap().map(|r| r.unwrap()).collect()
+    air2_core::tfrecord::RecordReader::open(FIXTURE).unwrap().map(|r| r.unwrap()).collect()
 }
 
 pub fn womd_request(record: &[u8]) -> api::PredictInteractionRequest {

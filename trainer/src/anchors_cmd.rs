@@ -1,4 +1,4 @@
-//! `air2-train anchors`: the anchor set of a model (DESIGN §4), fitted with
+//! `air2-train anchors`: the anchor set of a model (docs/method.md §4), fitted with
 //! the root library's masked K-Means on the ground-truth futures of marginal
 //! shards, per type (32 vehicle, 8 pedestrian, 30 cyclist), written as JSON
 //! (the form it takes in model metadata) with a PNG per type.
@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use tiny_skia::{Color, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
-use air2::anchors::{
+use air2_core::anchors::{
     ANCHORS_PER_TYPE, AnchorBase, AnchorSet, KMeansConfig, MaskedTrajectory, TypeAnchors, is_corrupt, kmeans,
 };
-use air2::scene::AgentType;
+use air2_core::scene::AgentType;
 
 use crate::examples::Shard;
 

@@ -1,7 +1,7 @@
 //! `air2-train calibrate`: fits an AIR² model's joint decoding on validation
 //! scenes and writes a copy of the model that carries it.
 //!
-//! A per-scene softmax is not calibrated across scenes (DESIGN §7), yet mAP
+//! A per-scene softmax is not calibrated across scenes (docs/method.md §10), yet mAP
 //! ranks the modes of all scenes together; and AIR² trained on few scenes
 //! still puts weight on pairs of futures that run into each other, which the
 //! overlap rate counts. `contract::Decoding` has one knob for each (a
@@ -16,10 +16,10 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use air2::contract::{Decoding, ModelMetadata};
-use air2::motion_metrics::{MetricsConfig, score};
-use air2::scene::Scene;
 use air2::service::server::{ModelSource, ModelSources, load_pipeline};
+use air2_core::contract::{Decoding, ModelMetadata};
+use air2_core::scene::Scene;
+use air2_metrics::{MetricsConfig, score};
 
 use crate::eval::{Kind, eval_config, load_cases, models, run_method, settle};
 

@@ -25,17 +25,17 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 
-use air2::contract::{ModelKind, RasterMode};
-use air2::motion_metrics::{
-    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, scene_displacements, score,
-};
-use air2::proto::air2::v1 as api;
 use air2::runtime::SessionOptions;
-use air2::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
 use air2::service::Config;
 use air2::service::codec::Encoded;
 use air2::service::pipeline::Pipeline;
 use air2::service::server::{ModelSource, ModelSources, load_pipeline};
+use air2_core::contract::{ModelKind, RasterMode};
+use air2_core::proto::air2::v1 as api;
+use air2_core::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
+use air2_metrics::{
+    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, scene_displacements, score,
+};
 
 /// Joint modes per scenario (what the challenge scores).
 const MODES: usize = 6;
@@ -372,13 +372,13 @@ pub(crate) fn read_scenes(
     tally: &mut SceneTally,
     mut f: impl FnMut(&mut SceneTally, usize, Vec<u8>, Scene) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
-    for (i, rec) in air2::tfrecord::RecordReader::open(path)?.enumerate() {
+    for (i, rec) in air2_core::tfrecord::RecordReader::open(path)?.enumerate() {
         let record = rec.with_context(|| format!("reading {}", path.display()))?;
         match Scene::from_womd_bytes(&record, &Limits::default(), "scenario") {
             Ok(scene) => f(tally, i, record, scene)?,
             Err(e) => {
                 use prost::Message;
-                let id = air2::proto::waymo::Scenario::decode(&record[..])
+                let id = air2_core::proto::waymo::Scenario::decode(&record[..])
                     .ok()
                     .and_then(|s| s.scenario_id)
                     .unwrap_or_default();
@@ -456,7 +456,7 @@ pub(crate) fn eval_config(concurrency: usize, scenes: usize) -> Config {
 /// pair's final displacements, the best of the first 6 modes), at 8 s, or
 /// for a scene whose logged future ends earlier (real tracks do; the metric
 /// does not measure it at 8 s) at the longest horizon it reaches, named in
-/// the table. Each is drawn with AIR²'s modes by `air2::picture`, as `air2
+/// the table. Each is drawn with AIR²'s modes by `air2_metrics::picture`, as `air2
 /// predict` draws them, into DIR/<rank>-<scenario_id>.png, and listed in
 /// DIR/worst.md. A scene measurable at no horizon is not ranked.
 fn worst_pictures(
@@ -508,7 +508,7 @@ fn worst_pictures(
     for (rank, (diff, horizon, fa, fv, c, p)) in rows.iter().enumerate() {
         let id: String = c.id.chars().map(|ch| if ch.is_ascii_alphanumeric() { ch } else { '_' }).collect();
         let name = format!("{:0digits$}-{id}.png", rank + 1);
-        let picture = air2::picture::draw(&c.scene, p, &air2::picture::PictureConfig::default())
+        let picture = air2_metrics::picture::draw(&c.scene, p, &air2_metrics::picture::PictureConfig::default())
             .with_context(|| format!("drawing scenario {}", c.id))?;
         let path = dir.join(&name);
         std::fs::write(&path, picture.to_png()).with_context(|| format!("writing {}", path.display()))?;
@@ -597,8 +597,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     // A pair counts for its rarest type, as the metric's breakdowns do.
     let mut pairs: BTreeMap<String, usize> = BTreeMap::new();
     for c in &kept {
-        let t = air2::motion_metrics::pair_object_type(c.pair.map(|a| c.scene.agents[a].agent_type))
-            .expect("a pair has agents");
+        let t =
+            air2_metrics::pair_object_type(c.pair.map(|a| c.scene.agents[a].agent_type)).expect("a pair has agents");
         *pairs.entry(format!("TYPE_{}", t.name().to_uppercase())).or_default() += 1;
     }
     let md = format!(

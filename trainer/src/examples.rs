@@ -15,14 +15,14 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 
-use air2::anchors::{MaskedTrajectory, is_corrupt};
-use air2::contract::{AirIdentity, sha256_hex};
-use air2::features::{FEATURE_LEN, FeatureLayout, agent_features};
-use air2::frame::{future_in_agent_frame, pair_kind};
 use air2::inference::AirModel;
-use air2::raster::{RasterConfig, Rasterizer};
 use air2::runtime::SessionOptions;
-use air2::scene::{AgentType, FUTURE_STEPS, Scene};
+use air2_core::anchors::{MaskedTrajectory, is_corrupt};
+use air2_core::contract::{AirIdentity, sha256_hex};
+use air2_core::features::{FEATURE_LEN, FeatureLayout, agent_features};
+use air2_core::frame::{future_in_agent_frame, pair_kind};
+use air2_core::raster::{RasterConfig, Rasterizer};
+use air2_core::scene::{AgentType, FUTURE_STEPS, Scene};
 
 use crate::eval::{SceneTally, read_scenes};
 
@@ -124,7 +124,7 @@ pub struct SceneExamples {
     pub examples: Vec<Example>,
     /// Trajectories (pairs, for interaction shards) dropped as corrupt: a
     /// corrupt future, or a physically impossible state in the history (see
-    /// `air2::scene`).
+    /// `air2_core::scene`).
     pub dropped: usize,
     /// Why each agent (or the pair) that gave no example gave none.
     pub reasons: Vec<String>,
@@ -425,7 +425,7 @@ impl Shard {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use air2::scene::Limits;
+    use air2_core::scene::Limits;
 
     /// A perception glitch in the history of an agent to predict drops its
     /// examples, as the server refuses to predict it; one on another track
@@ -433,7 +433,7 @@ mod tests {
     #[test]
     fn a_glitch_in_a_predicted_history_drops_the_example_and_is_counted() {
         let r = Rasterizer::new(RasterConfig::default()).unwrap();
-        let base = air2::fixture::scenario(&air2::fixture::FixtureSpec::small(5));
+        let base = air2_core::fixture::scenario(&air2_core::fixture::FixtureSpec::small(5));
         let run = |t: Option<usize>, kind| {
             let mut s = base.clone();
             if let Some(t) = t {

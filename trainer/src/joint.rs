@@ -1,4 +1,4 @@
-//! AIR² (DESIGN §6–7): the AIR network plus a joint head, its loss, its
+//! AIR² (docs/method.md §6.2, §7.3): the AIR network plus a joint head, its loss, its
 //! training loop (`air2-train train-air2`) and its ONNX export.
 //!
 //! The joint head reads concat(shared features, pooled image embedding) ->
@@ -32,13 +32,13 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use air2::anchors::{AnchorSet, K};
-use air2::contract::{AirIdentity, METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
-use air2::features::FEATURE_LEN;
-use air2::frame::PAIR_KINDS;
-use air2::onnx::{Dim, GraphBuilder};
-use air2::raster::unit;
-use air2::scene::{AgentType, FUTURE_STEPS};
+use air2_core::anchors::{AnchorSet, K};
+use air2_core::contract::{AirIdentity, METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
+use air2_core::features::FEATURE_LEN;
+use air2_core::frame::PAIR_KINDS;
+use air2_core::raster::unit;
+use air2_core::scene::{AgentType, FUTURE_STEPS};
+use air2_onnx::{Dim, GraphBuilder};
 
 use crate::examples::{Shard, ShardKind, ShardMeta};
 use crate::model::{AirNet, AirOutput, Constants, SHARED, linear, onnx_select};
@@ -161,7 +161,7 @@ pub struct PairBatch {
     pub valid: Tensor<2>,
 }
 
-/// The AIR² loss (DESIGN §7) of a pair batch: (total, cls, marginal, reg).
+/// The AIR² loss (docs/method.md §7.3) of a pair batch: (total, cls, marginal, reg).
 pub fn air2_loss(out: &Air2Output, b: &PairBatch, w: &Weights) -> [Tensor<1>; 4] {
     let n2 = b.anchor.dims()[0];
     let n = n2 / 2;
@@ -503,7 +503,7 @@ pub fn export(
     cfg: &Air2Config,
     model: &Air2Net,
     anchors: &AnchorSet,
-    raster: &air2::raster::RasterConfig,
+    raster: &air2_core::raster::RasterConfig,
     raster_mode: RasterMode,
     partner_air: Option<&AirIdentity>,
     path: &Path,
@@ -529,7 +529,7 @@ pub fn export(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use air2::anchors::TypeAnchors;
+    use air2_core::anchors::TypeAnchors;
     use burn::tensor::Distribution;
     use ort::value::Tensor as OrtTensor;
 
@@ -538,15 +538,15 @@ mod tests {
         let shard = |air: Option<(&str, &str)>, sha: Option<&str>| ShardMeta {
             kind: ShardKind::InteractionRerasterized,
             rows: 0,
-            raster: air2::raster::RasterConfig::default(),
-            features: air2::features::FeatureLayout::current(),
+            raster: air2_core::raster::RasterConfig::default(),
+            features: air2_core::features::FeatureLayout::current(),
             rows_per_type: [0; 3],
             dropped_corrupt: 0,
             sources: vec![],
             air_model: air.map(|(n, v)| (n.into(), v.into())),
             air_sha256: sha.map(Into::into),
         };
-        let sha = air2::contract::sha256_hex(b"air");
+        let sha = air2_core::contract::sha256_hex(b"air");
         let paths: Vec<PathBuf> = ["a", "b"].map(PathBuf::from).into();
         let a = shard(Some(("air", "1")), Some(&sha));
         let id = shards_air([&a, &a.clone()], &paths).unwrap();

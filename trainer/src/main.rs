@@ -24,7 +24,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
-use air2::scene::{Limits, Scene};
+use air2_core::scene::{Limits, Scene};
 
 #[derive(Parser)]
 #[command(name = "air2-train", version, about = "Offline tools for the air2 models")]
@@ -75,7 +75,7 @@ enum Command {
     },
     /// Train the AIR (marginal) network; writes RUN/air.onnx at the end.
     TrainAir {
-        /// TOML config (see README); saved into the run folder.
+        /// TOML config (see docs/training.md); saved into the run folder.
         #[arg(long)]
         config: PathBuf,
         /// Continue from the run folder's checkpoint.
@@ -157,7 +157,7 @@ enum Command {
         #[arg(long)]
         concurrency: Option<usize>,
     },
-    /// The metric-loss sensitivity analysis (DESIGN §7): blend an AIR²
+    /// The metric-loss sensitivity analysis (docs/method.md §7.5): blend an AIR²
     /// model's confidences, then its trajectories, towards the ground truth
     /// on validation scenes and print the loss weights w_cls / w_reg that
     /// the mAP gains suggest.
@@ -319,8 +319,8 @@ fn main() -> anyhow::Result<()> {
         Command::Score { scenarios, predictions, out } => score::run(&scenarios, &predictions, out.as_deref()),
         Command::Anchors { shards, out, png, seed, base } => {
             let base = match base {
-                BaseArg::Origin => air2::anchors::AnchorBase::Origin,
-                BaseArg::LastVelocity => air2::anchors::AnchorBase::LastVelocity,
+                BaseArg::Origin => air2_core::anchors::AnchorBase::Origin,
+                BaseArg::LastVelocity => air2_core::anchors::AnchorBase::LastVelocity,
             };
             let (set, sizes) = anchors_cmd::fit(&shards, seed, base)?;
             std::fs::write(&out, serde_json::to_string(&set)?).with_context(|| format!("writing {}", out.display()))?;
@@ -329,7 +329,7 @@ fn main() -> anyhow::Result<()> {
             }
             if let Some(dir) = png {
                 std::fs::create_dir_all(&dir)?;
-                for t in air2::scene::AgentType::PREDICTED {
+                for t in air2_core::scene::AgentType::PREDICTED {
                     anchors_cmd::picture(set.get(t).unwrap(), &dir.join(format!("{}.png", t.name())))?;
                 }
             }
@@ -346,8 +346,13 @@ fn main() -> anyhow::Result<()> {
                 None => None,
             };
             let started = Instant::now();
-            let (meta, tally) =
-                examples::write_shard(&scenarios, &out, kind, air2::raster::RasterConfig::default(), air.as_deref())?;
+            let (meta, tally) = examples::write_shard(
+                &scenarios,
+                &out,
+                kind,
+                air2_core::raster::RasterConfig::default(),
+                air.as_deref(),
+            )?;
             println!("{}", tally.line());
             tracing::info!(
                 rows = meta.rows,
@@ -365,8 +370,8 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn simulate(args: &SimulateArgs) -> anyhow::Result<()> {
-    let mut writer =
-        air2::tfrecord::RecordWriter::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut writer = air2_core::tfrecord::RecordWriter::create(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let mut summary_file = match &args.summary {
         Some(p) => Some(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,

@@ -1,4 +1,4 @@
-//! The AIR network (DESIGN §6) in burn, and its export to ONNX.
+//! The AIR network (docs/method.md §6.1) in burn, and its export to ONNX.
 //!
 //! Image -> CNN backbone -> global average pooling -> shared FFN (300, ReLU)
 //! -> one expert head per agent type: Linear(shared) + FFN(past-state
@@ -7,7 +7,7 @@
 //! type's padded anchors are masked in the logits, and each anchor's
 //! trajectory is the anchor plus the decoded spline residual. All of that is
 //! in the graph (burn and ONNX alike), so the server only reads
-//! `logits` and `trajectories` (see `air2::contract::io`).
+//! `logits` and `trajectories` (see `air2_core::contract::io`).
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -15,12 +15,12 @@ use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::{relu, sigmoid, silu};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use air2::anchors::{AnchorBase, AnchorSet, K};
-use air2::contract::io;
-use air2::features::FEATURE_LEN;
-use air2::onnx::{Dim, GraphBuilder};
-use air2::scene::{AgentType, FUTURE_STEPS};
-use air2::spline::{BASIS, NUM_CONTROL_POINTS};
+use air2_core::anchors::{AnchorBase, AnchorSet, K};
+use air2_core::contract::io;
+use air2_core::features::FEATURE_LEN;
+use air2_core::scene::{AgentType, FUTURE_STEPS};
+use air2_core::spline::{BASIS, NUM_CONTROL_POINTS};
+use air2_onnx::{Dim, GraphBuilder};
 
 /// Channels of the `small` backbone's 3x3 stride-2 convolutions.
 pub const SMALL_CHANNELS: [usize; 5] = [16, 32, 64, 96, 128];
@@ -388,7 +388,7 @@ impl AirNet {
     }
 
     /// The ONNX graph of this network (inference mode), inputs and outputs
-    /// named as `air2::contract::io` says.
+    /// named as `air2_core::contract::io` says.
     pub fn to_onnx(&self, c: &Constants, height: usize, width: usize, metadata: &[(&str, String)]) -> Vec<u8> {
         let mut g = GraphBuilder::new("air");
         let batch = Dim::Named("batch");
@@ -441,7 +441,7 @@ impl AirNet {
             g.constant("spline_basis_t", &[NUM_CONTROL_POINTS as i64, FUTURE_STEPS as i64], &Constants::basis_t());
         let per_axis = g.reshape(&controls, &[-1, K as i64, 2, NUM_CONTROL_POINTS as i64]);
         let residual = g.op("MatMul", &[&per_axis, &basis], vec![]);
-        let residual = g.op("Transpose", &[&residual], vec![air2::onnx::attr_ints("perm", &[0, 1, 3, 2])]);
+        let residual = g.op("Transpose", &[&residual], vec![air2_onnx::attr_ints("perm", &[0, 1, 3, 2])]);
         let mut trajectories = g.add(&anchors, &residual);
         if let Some(base) = &c.base {
             let base = g.constant("anchor_base", &[FEATURE_LEN as i64, (FUTURE_STEPS * 2) as i64], base);
@@ -495,7 +495,7 @@ pub fn onnx_select(g: &mut GraphBuilder, onehot: &str, outs: &[String]) -> Strin
 #[cfg(test)]
 mod tests {
     use super::*;
-    use air2::anchors::TypeAnchors;
+    use air2_core::anchors::TypeAnchors;
     use burn::optim::{AdamWConfig, GradientsParams};
     use burn::tensor::Distribution;
     use ort::value::Tensor as OrtTensor;
@@ -560,17 +560,17 @@ mod tests {
         let device = Device::flex();
 
         // A real raster of the shipped fixture plus a random image.
-        let scenario = &air2::tfrecord::read_scenarios(concat!(
+        let scenario = &air2_core::tfrecord::read_scenarios(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../tests/fixtures/intersections.tfrecord"
         ))
         .unwrap()[0];
-        let scene = air2::scene::Scene::from_womd(scenario, &air2::scene::Limits::default(), "s").unwrap();
+        let scene = air2_core::scene::Scene::from_womd(scenario, &air2_core::scene::Limits::default(), "s").unwrap();
         let agent = scene.agent_index(scene.objects_of_interest[0]).unwrap();
-        let raster = air2::raster::Rasterizer::new(air2::raster::RasterConfig::default()).unwrap();
+        let raster = air2_core::raster::Rasterizer::new(air2_core::raster::RasterConfig::default()).unwrap();
         let mut image = raster.render(&scene, agent, None).unwrap().to_chw();
         image.extend((0..3 * h * w).map(|i| ((i * 7919) % 1000) as f32 / 1000.0));
-        let mut features = air2::features::agent_features(&scene, agent).unwrap().as_slice().to_vec();
+        let mut features = air2_core::features::agent_features(&scene, agent).unwrap().as_slice().to_vec();
         features.extend((0..FEATURE_LEN).map(|i| (i as f32 * 0.37).sin() * 3.0));
         let onehot = vec![0.0f32, 1.0, 0.0, 0.0, 0.0, 1.0];
 

@@ -12,8 +12,8 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use prost::Message;
 
-use air2::contract::ModelMetadata;
-use air2::proto::onnx::ModelProto;
+use air2_core::contract::ModelMetadata;
+use air2_core::proto::onnx::ModelProto;
 
 pub struct RecordAirArgs {
     /// The re-rasterized AIR² model.
@@ -44,8 +44,8 @@ pub fn run(args: &RecordAirArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use air2::contract::{AirIdentity, sha256_hex};
     use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
+    use air2_core::contract::{AirIdentity, sha256_hex};
 
     #[test]
     fn records_the_air_model_and_the_version_in_place() {

@@ -1,13 +1,13 @@
-//! `air2-train score`: the official WOMD joint metrics (DESIGN §9) of a
+//! `air2-train score`: the official WOMD joint metrics (docs/method.md §9) of a
 //! predictions file against the TFRecord of scenarios it was made for, as
 //! JSON in the layout of the official tooling's `.metrics.json` (see
-//! `air2::motion_metrics`).
+//! `air2_metrics`).
 
 use std::path::Path;
 
 use anyhow::Context;
 
-use air2::motion_metrics::{MetricsConfig, Predictions, load_scenes, score};
+use air2_metrics::{MetricsConfig, Predictions, load_scenes, score};
 
 /// Scores `predictions` against `scenarios`; writes the metrics JSON to
 /// `out`, or to stdout without one.

@@ -1,5 +1,5 @@
-//! `air2-train sensitivity`: the metric-loss sensitivity analysis of DESIGN
-//! §7, which sets the AIR² loss weights w_cls / w_reg from what each loss is
+//! `air2-train sensitivity`: the metric-loss sensitivity analysis of
+//! docs/method.md §7.5, which sets the AIR² loss weights w_cls / w_reg from what each loss is
 //! worth in mAP.
 //!
 //! On validation scenes, the AIR² model's full joint grid (every anchor pair
@@ -7,7 +7,7 @@
 //! `JointModel`, the server's decoding with the plain softmax) is blended
 //! towards the ground truth by alpha, once per loss:
 //! - classification: p' = (1 - alpha) p + alpha onehot(i*, j*), which lowers
-//!   L_cls = -log p[i*, j*] + L_m (DESIGN §7, w_m = 1);
+//!   L_cls = -log p[i*, j*] + L_m (docs/method.md §7.3, w_m = 1);
 //! - regression: the assigned modes' trajectories x' = (1 - alpha) x +
 //!   alpha x_gt, which lowers L_reg (half the masked squared error of mode
 //!   i* for agent 0 plus mode j* for agent 1).
@@ -19,12 +19,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use air2::contract::{Decoding, ModelMetadata, sha256_hex};
-use air2::frame::{AgentFrame, future_in_agent_frame};
 use air2::inference::{AirModel, JointModel};
-use air2::motion_metrics::{JointMode, MetricsConfig, Predictions, ScenarioPrediction, score};
 use air2::runtime::SessionOptions;
-use air2::scene::{FUTURE_STEPS, Scene};
+use air2_core::contract::{Decoding, ModelMetadata, sha256_hex};
+use air2_core::frame::{AgentFrame, future_in_agent_frame};
+use air2_core::scene::{FUTURE_STEPS, Scene};
+use air2_metrics::{JointMode, MetricsConfig, Predictions, ScenarioPrediction, score};
 
 use crate::eval::{load_cases, models};
 
@@ -80,7 +80,7 @@ impl Grid {
     }
 
     /// L_cls = -log p[i*, j*] + L_m, with L_m = -log sum_j p[i*, j] -
-    /// log sum_i p[i, j*] (DESIGN §7).
+    /// log sum_i p[i, j*] (docs/method.md §7.3).
     fn cls_loss(&self) -> f64 {
         let [a, b] = self.star;
         let row: f64 = self.cells.iter().filter(|c| c.1 == a).map(|c| c.0).sum();
@@ -247,8 +247,8 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
                 let (points, mask) = future_in_agent_frame(s, a);
                 // Anchors are offsets from their base (constant velocity for
                 // newer models): compare them with the truth minus the base.
-                let features = air2::features::agent_features(s, a)?;
-                let logged = air2::anchors::MaskedTrajectory { points, valid: mask };
+                let features = air2_core::features::agent_features(s, a)?;
+                let logged = air2_core::anchors::MaskedTrajectory { points, valid: mask };
                 let points = meta.anchors.base.deviation(&logged, features.as_slice()).points;
                 star[k] = meta.anchors.nearest_anchor(s.agents[a].agent_type, &points, &mask)?;
                 let head = meta.anchors.get(s.agents[a].agent_type).context("a predicted type has anchors")?;
@@ -296,7 +296,7 @@ pub fn run(args: &SensitivityArgs) -> anyhow::Result<()> {
     let gain_cls = (map_c - map0) / (cls0 - cls_c);
     let gain_reg = (map_r - map0) / (reg0 - reg_r);
     let ratio = gain_cls / gain_reg;
-    // What the grids look like (DESIGN §7 aside): medians over scenes.
+    // What the grids look like: medians over scenes.
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(f64::NAN)

@@ -33,10 +33,10 @@ use std::path::Path;
 use anyhow::Context;
 use serde::Serialize;
 
-use air2::frame::AgentFrame;
-use air2::proto::waymo::Scenario;
-use air2::raster::RasterConfig;
-use air2::scene::{AgentType, FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State, wrap_angle};
+use air2_core::frame::AgentFrame;
+use air2_core::proto::waymo::Scenario;
+use air2_core::raster::RasterConfig;
+use air2_core::scene::{AgentType, FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State, wrap_angle};
 
 use crate::eval::{SceneTally, read_scenes};
 
@@ -610,7 +610,7 @@ pub fn check_generated(out: &Path, index: usize, scenario: &Scenario, tally: &mu
 #[cfg(test)]
 mod tests {
     use super::*;
-    use air2::scene::{Agent, FeatureKind, LaneType, MapFeature};
+    use air2_core::scene::{Agent, FeatureKind, LaneType, MapFeature};
     use std::f64::consts::FRAC_PI_2;
 
     /// An agent valid at all 91 steps, its state at step t (t = 10 is now)

@@ -3,7 +3,7 @@
 //!
 //! Examples come from marginal shards; each step samples the three agent
 //! types with equal probability (WOMD is mostly vehicles), assigns each
-//! example its nearest anchor (DESIGN §7, the library's `nearest_anchor`),
+//! example its nearest anchor (docs/method.md §4, the library's `nearest_anchor`),
 //! and minimises the AIR loss: -w_cls log p[a*] + 1/2 sum_t of the masked
 //! squared error of mode a*. AdamW with linear warm-up and cosine decay.
 //! A run folder holds the config, a JSONL log, a PNG of the loss curves,
@@ -21,11 +21,11 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use air2::anchors::{AnchorSet, K};
-use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata};
-use air2::features::FEATURE_LEN;
-use air2::raster::unit;
-use air2::scene::{AgentType, FUTURE_STEPS};
+use air2_core::anchors::{AnchorSet, K};
+use air2_core::contract::{METADATA_KEY, ModelKind, ModelMetadata};
+use air2_core::features::FEATURE_LEN;
+use air2_core::raster::unit;
+use air2_core::scene::{AgentType, FUTURE_STEPS};
 
 use crate::examples::Shard;
 use crate::model::{AirNet, AirOutput, BackboneKind, Constants};
@@ -193,7 +193,7 @@ pub fn masked_sq_error(pred: Tensor<3>, gt: Tensor<3>, valid: Tensor<2>) -> Tens
     (per_step * valid).sum_dim(1).reshape([n]) * 0.5
 }
 
-/// The AIR loss (DESIGN §7): (total, classification, regression), batch means.
+/// The AIR loss (docs/method.md §7.2): (total, classification, regression), batch means.
 pub fn air_loss(out: &AirOutput, b: &Batch, w_cls: f32) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
     let n = b.anchor.dims()[0];
     let cls = -log_softmax(out.logits.clone(), 1).gather(1, b.anchor.clone().reshape([n, 1])).mean();
@@ -343,7 +343,7 @@ pub fn export(
     cfg: &TrainConfig,
     model: &AirNet,
     anchors: &AnchorSet,
-    raster: &air2::raster::RasterConfig,
+    raster: &air2_core::raster::RasterConfig,
     path: &Path,
 ) -> anyhow::Result<()> {
     let mut meta = ModelMetadata::new(ModelKind::Air, &cfg.name, &cfg.version, raster.clone(), anchors.clone());
@@ -383,13 +383,13 @@ pub fn verify_export(model: &AirNet, anchors: &AnchorSet, onnx: &[u8], shard: &S
     let err = |e: ort::Error| anyhow::anyhow!("ONNX Runtime: {e}");
     let outputs = session
         .run(ort::inputs![
-            air2::contract::io::IMAGE => OrtTensor::from_array(([n, 3, h, w], crate::model::tensor_vec(b.image))).map_err(err)?,
-            air2::contract::io::FEATURES => OrtTensor::from_array(([n, FEATURE_LEN], crate::model::tensor_vec(b.features))).map_err(err)?,
-            air2::contract::io::AGENT_TYPE => OrtTensor::from_array(([n, 3], crate::model::tensor_vec(b.agent_type))).map_err(err)?,
+            air2_core::contract::io::IMAGE => OrtTensor::from_array(([n, 3, h, w], crate::model::tensor_vec(b.image))).map_err(err)?,
+            air2_core::contract::io::FEATURES => OrtTensor::from_array(([n, FEATURE_LEN], crate::model::tensor_vec(b.features))).map_err(err)?,
+            air2_core::contract::io::AGENT_TYPE => OrtTensor::from_array(([n, 3], crate::model::tensor_vec(b.agent_type))).map_err(err)?,
         ])
         .map_err(err)?;
-    let (_, ort_logits) = outputs[air2::contract::io::LOGITS].try_extract_tensor::<f32>().map_err(err)?;
-    let (_, ort_traj) = outputs[air2::contract::io::TRAJECTORIES].try_extract_tensor::<f32>().map_err(err)?;
+    let (_, ort_logits) = outputs[air2_core::contract::io::LOGITS].try_extract_tensor::<f32>().map_err(err)?;
+    let (_, ort_traj) = outputs[air2_core::contract::io::TRAJECTORIES].try_extract_tensor::<f32>().map_err(err)?;
     let mut worst = 0f32;
     for (i, r) in rows.iter().enumerate() {
         let count = anchors.get(AgentType::PREDICTED[shard.agent_type(r.row)]).map_or(0, |h| h.count());
@@ -429,7 +429,7 @@ mod tests {
     fn air_loss_ignores_invalid_steps_and_masked_anchors() {
         let d = Device::flex();
         // One example; anchors 0 and 1 real, the rest masked.
-        let mut logits = vec![air2::contract::io::MASKED; K];
+        let mut logits = vec![air2_core::contract::io::MASKED; K];
         logits[0] = 1.0;
         logits[1] = 3.0;
         // Mode 1 is 2 m off in x at every step; the ground truth is valid

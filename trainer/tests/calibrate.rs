@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use air2::contract::{Decoding, ModelMetadata};
+use air2_core::contract::{Decoding, ModelMetadata};
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/intersections.tfrecord");
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
@@ -63,7 +63,7 @@ fn calibrate_writes_the_best_decoding_of_its_grid_into_a_copy_of_the_model() {
     // Only the metadata changed: the same graph and weights, and ONNX
     // Runtime loads it as an AIR² model.
     use prost::Message;
-    let graph = |b: &[u8]| air2::proto::onnx::ModelProto::decode(b).unwrap().graph;
+    let graph = |b: &[u8]| air2_core::proto::onnx::ModelProto::decode(b).unwrap().graph;
     assert_eq!(graph(&original), graph(&written));
     let opts = air2::runtime::SessionOptions::default();
     assert_eq!(air2::inference::read_metadata(&written, &opts).unwrap().decoding, after.decoding);

@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use air2::motion_metrics::{MetricsConfig, Predictions, load_scenes, scene_displacements, score};
+use air2_metrics::{MetricsConfig, Predictions, load_scenes, scene_displacements, score};
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/intersections.tfrecord");
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
@@ -75,7 +75,11 @@ fn eval_writes_scoreable_predictions_for_every_method() {
 /// per-scene minFDE at 8 s of `air2` minus `const_velocity`, recomputed here
 /// from the predictions files by the metric's own per-scene function, and
 /// its picture is there.
-fn worst_is_the_scene_air2_loses_most_on(png: &std::path::Path, out: &std::path::Path, scenes: &[air2::scene::Scene]) {
+fn worst_is_the_scene_air2_loses_most_on(
+    png: &std::path::Path,
+    out: &std::path::Path,
+    scenes: &[air2_core::scene::Scene],
+) {
     let config = MetricsConfig::default();
     let fde = |method: &str| -> Vec<(String, f64)> {
         let p = Predictions::load(out.join(format!("{method}.predictions.json"))).unwrap();

@@ -5,11 +5,11 @@
 use std::path::Path;
 use std::process::Command;
 
-use air2::anchors::{AnchorBase, AnchorSet};
-use air2::features::{FEATURE_LEN, agent_features};
-use air2::frame::future_in_agent_frame;
-use air2::raster::{RasterConfig, Rasterizer};
-use air2::scene::{Limits, Scene};
+use air2_core::anchors::{AnchorBase, AnchorSet};
+use air2_core::features::{FEATURE_LEN, agent_features};
+use air2_core::frame::future_in_agent_frame;
+use air2_core::raster::{RasterConfig, Rasterizer};
+use air2_core::scene::{Limits, Scene};
 
 fn run(args: &[&str]) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_air2-train")).args(args).output().unwrap();
@@ -33,7 +33,7 @@ fn shards_hold_the_library_computation_and_anchors_fit() {
     assert_eq!(rows, 80, "two tracks_to_predict per scenario");
 
     // Row 0 is the first scenario's first track to predict, made again here.
-    let scenarios = air2::tfrecord::read_scenarios(d("s.tfrecord")).unwrap();
+    let scenarios = air2_core::tfrecord::read_scenarios(d("s.tfrecord")).unwrap();
     let scene = Scene::from_womd(&scenarios[0], &Limits::default(), "s").unwrap();
     let agent = scene.agent_index(scene.tracks_to_predict[0]).unwrap();
     let r = Rasterizer::new(RasterConfig::default()).unwrap();

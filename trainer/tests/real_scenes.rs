@@ -1,7 +1,7 @@
 //! Every command that reads scenario files goes through the scenes of
 //! ../shared/womd (real-dev-62: 62 real WOMD scenes; random-64; real-1, a
 //! real scene without `objects_of_interest`) and through a copy of
-//! real-dev-62 with the README's kind of perception glitch (108 m/s) put on
+//! real-dev-62 with docs/service.md's kind of perception glitch (108 m/s) put on
 //! a background track of one scene and on the pair of another. The files are
 //! only read (the copy lives in a temporary folder): nothing derived from
 //! them may be committed. Where ../shared is absent the tests say so and
@@ -13,14 +13,7 @@ use std::process::Command;
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
 
 fn shared(name: &str) -> Option<PathBuf> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/womd").join(name);
-    if !path.is_file() {
-        // CI has ../shared: there a missing file must not pass unnoticed.
-        assert!(std::env::var_os("CI").is_none(), "{} not found, and CI is set", path.display());
-        eprintln!("skipping: {} not found (it exists only on the project's machines)", path.display());
-        return None;
-    }
-    Some(path)
+    air2_core::fixture::shared_data(&format!("womd/{name}"))
 }
 
 fn run(args: &[&str]) -> String {
@@ -109,14 +102,14 @@ fn every_command_reads_real_1() {
 fn a_glitch_on_a_real_background_track_is_ignored_and_one_on_the_pair_skips_the_scene() {
     use prost::Message;
     let Some(file) = shared("real-dev-62.tfrecord.gz") else { return };
-    let limits = air2::scene::Limits::default();
+    let limits = air2_core::scene::Limits::default();
     let dir = tempfile::tempdir().unwrap();
     let copy = dir.path().join("glitched.tfrecord");
-    let mut w = air2::tfrecord::RecordWriter::create(&copy).unwrap();
+    let mut w = air2_core::tfrecord::RecordWriter::create(&copy).unwrap();
     let mut glitched_pair_id = String::new();
-    for (i, rec) in air2::tfrecord::RecordReader::open(&file).unwrap().enumerate() {
-        let mut s = air2::proto::waymo::Scenario::decode(&rec.unwrap()[..]).unwrap();
-        let scene = air2::scene::Scene::from_womd(&s, &limits, "scenario").unwrap();
+    for (i, rec) in air2_core::tfrecord::RecordReader::open(&file).unwrap().enumerate() {
+        let mut s = air2_core::proto::waymo::Scenario::decode(&rec.unwrap()[..]).unwrap();
+        let scene = air2_core::scene::Scene::from_womd(&s, &limits, "scenario").unwrap();
         let pair = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest").unwrap();
         let now = scene.current_index;
         let target = match i {

@@ -1,14 +1,15 @@
 //! `air2-train simulate`: what it writes reads back through the project's
-//! WOMD reader as valid scenes, is reproducible for a seed, has no two boxes
+//! WOMD reader as valid scenes, is reproducible for a seed (and the same
+//! bytes for a seed as when the test was written), has no two boxes
 //! overlapping at any step, keeps accelerations physical, and produces pairs
 //! whose outcomes are jointly correlated.
 
 use std::path::Path;
 use std::process::Command;
 
-use air2::proto::waymo::Scenario;
-use air2::scene::{AgentType, Limits, Scene};
-use air2::tfrecord::read_scenarios;
+use air2_core::proto::waymo::Scenario;
+use air2_core::scene::{AgentType, Limits, Scene};
+use air2_core::tfrecord::read_scenarios;
 
 fn simulate(dir: &Path, name: &str, n: u32, seed: u32, extra: &[&str]) -> (Vec<u8>, String) {
     let out = dir.join(name);
@@ -89,6 +90,22 @@ fn check_scenario(s: &Scenario) {
     }
 }
 
+/// The simulator's templates, as `--stats` and `--summary` name them.
+const TEMPLATES: [&str; 12] = [
+    "unprotected_left",
+    "stop_sign",
+    "all_way_stop",
+    "merge",
+    "lane_change",
+    "following",
+    "independent",
+    "right_turn_pedestrian",
+    "pedestrian_crossing",
+    "right_turn_cyclist",
+    "cyclist_stop_sign",
+    "cyclist_left_turn",
+];
+
 #[test]
 fn scenarios_read_back_are_valid_and_physical() {
     let dir = tempfile::tempdir().unwrap();
@@ -111,6 +128,38 @@ fn output_is_deterministic_for_a_seed() {
     // Scenario i depends only on (seed, i): a shorter run is a prefix.
     let (d, _) = simulate(dir.path(), "d.tfrecord", 5, 5, &[]);
     assert!(a.starts_with(&d));
+}
+
+/// A seed stands for the same scenes from one version to the next: the
+/// models were trained, and README's and docs/sim-vs-real.md's numbers
+/// measured, on files named by their seed. So tidying `trainer/src/simulate`
+/// must draw every random number in the same order, and this test holds the
+/// bytes of one run (100 scenes of seed 5, which have every template, every
+/// map each template uses and independent pairs of every class).
+///
+/// Update the constants only on a deliberate change of what the simulator
+/// generates (and say so where its numbers are quoted); they are the
+/// `sha256sum` of `air2-train simulate --scenarios 100 --seed 5 --out
+/// sim.tfrecord --summary sim.jsonl`. They were measured on x86-64 Linux:
+/// `sin`, `cos` and the like come from the platform's maths library, and
+/// one that rounds differently may write other bytes.
+#[test]
+fn simulated_bytes_are_unchanged() {
+    const TFRECORD_SHA256: &str = "ff549330f5fb565093b974afcd3dafe1a97b4ad802ef57df1dfc74539e7164a3";
+    const SUMMARY_SHA256: &str = "96e9d761b6343679f95f42d3f110a3e38c0ab9d067066fae66f713347a29c98f";
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("sim.jsonl");
+    let (bytes, _) = simulate(dir.path(), "sim.tfrecord", 100, 5, &["--summary", summary.to_str().unwrap()]);
+    let summaries = std::fs::read_to_string(&summary).unwrap();
+    let templates: std::collections::BTreeSet<String> = summaries
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["template"].as_str().unwrap().to_string())
+        .collect();
+    for t in TEMPLATES {
+        assert!(templates.contains(t), "template {t} is in the run the digests hold");
+    }
+    assert_eq!(air2_core::contract::sha256_hex(&bytes), TFRECORD_SHA256, "the simulated scenes changed");
+    assert_eq!(air2_core::contract::sha256_hex(summaries.as_bytes()), SUMMARY_SHA256, "the scenes' summaries changed");
 }
 
 #[test]
@@ -140,20 +189,7 @@ fn stats_show_correlated_outcomes_and_the_pair_type_mix() {
         (0.5..0.7).contains(&c("VV")) && (0.12..0.28).contains(&c("PED")) && (0.12..0.28).contains(&c("CYC")),
         "{classes}"
     );
-    for t in [
-        "unprotected_left",
-        "stop_sign",
-        "all_way_stop",
-        "merge",
-        "lane_change",
-        "following",
-        "independent",
-        "right_turn_pedestrian",
-        "pedestrian_crossing",
-        "right_turn_cyclist",
-        "cyclist_stop_sign",
-        "cyclist_left_turn",
-    ] {
+    for t in TEMPLATES {
         assert!(stats[t]["scenarios"].as_u64().unwrap() >= 5, "template {t} is generated: {}", stats[t]);
     }
 }
@@ -189,7 +225,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn realism(scenarios: &[Scenario]) -> Realism {
-    use air2::proto::waymo::map_feature::FeatureData;
+    use air2_core::proto::waymo::map_feature::FeatureData;
     let mut r = Realism::default();
     let (mut agents, mut map_points, mut jitter) = (Vec::new(), Vec::new(), Vec::new());
     let (mut slow, mut up, mut down, mut turn, mut off, mut all, mut all_off) = (0, 0, 0, 0, 0, 0, 0);
@@ -234,8 +270,9 @@ fn realism(scenarios: &[Scenario]) -> Realism {
             let (a, b) = (&t.states[10], &t.states[90]);
             assert!(a.valid() && b.valid());
             r.pair_agents += 1;
-            let speed =
-                |st: &air2::proto::waymo::ObjectState| f64::from(st.velocity_x()).hypot(f64::from(st.velocity_y()));
+            let speed = |st: &air2_core::proto::waymo::ObjectState| {
+                f64::from(st.velocity_x()).hypot(f64::from(st.velocity_y()))
+            };
             let (v0, v8) = (speed(a), speed(b));
             slow += usize::from(v0 < 1.0);
             up += usize::from(v8 - v0 > 2.0);

@@ -5,10 +5,10 @@
 use std::path::Path;
 use std::process::Command;
 
-use air2::fixture::{FixtureSpec, scenario};
+use air2_core::fixture::{FixtureSpec, scenario};
 
 fn write(path: &Path, seeds: &[u64]) {
-    let mut w = air2::tfrecord::RecordWriter::create(path).unwrap();
+    let mut w = air2_core::tfrecord::RecordWriter::create(path).unwrap();
     for &seed in seeds {
         w.write_scenario(&scenario(&FixtureSpec::small(seed))).unwrap();
     }
@@ -72,13 +72,10 @@ fn stats_describe_each_file_side_by_side() {
 
 #[test]
 fn stats_on_the_shared_files_count_every_scene() {
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/womd");
-    let files = ["real-dev-62.tfrecord.gz", "random-64.tfrecord", "real-1.tfrecord"].map(|f| shared.join(f));
-    if let Some(missing) = files.iter().find(|f| !f.is_file()) {
-        // CI has ../shared: there a missing file must not pass unnoticed.
-        assert!(std::env::var_os("CI").is_none(), "{} not found, and CI is set", missing.display());
-        eprintln!("skipping: {} not found (it exists only on the project's machines)", missing.display());
-        return;
+    let mut files = Vec::new();
+    for f in ["real-dev-62.tfrecord.gz", "random-64.tfrecord", "real-1.tfrecord"] {
+        let Some(path) = air2_core::fixture::shared_data(&format!("womd/{f}")) else { return };
+        files.push(path);
     }
     let args: Vec<&str> =
         ["stats"].into_iter().chain(files.iter().flat_map(|f| ["--scenarios", f.to_str().unwrap()])).collect();

@@ -5,7 +5,7 @@
 
 use std::process::Command;
 
-use air2::contract::{METADATA_KEY, ModelKind, ModelMetadata, io};
+use air2_core::contract::{METADATA_KEY, ModelKind, ModelMetadata, io};
 
 fn run(args: &[&str]) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_air2-train")).args(args).output().unwrap();
@@ -105,7 +105,7 @@ fn simulate_to_onnx_in_miniature() {
     let mut session = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
     let meta = ModelMetadata::from_json(session.metadata().unwrap().custom(METADATA_KEY).as_deref()).unwrap();
     assert_eq!(meta.kind, ModelKind::Air2);
-    assert_eq!(meta.raster_mode, Some(air2::contract::RasterMode::Green));
+    assert_eq!(meta.raster_mode, Some(air2_core::contract::RasterMode::Green));
     let outputs = session
         .run(ort::inputs![
             io::IMAGE => ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.5f32; 3 * h * w])).unwrap(),
@@ -152,5 +152,5 @@ fn simulate_to_onnx_in_miniature() {
     let bytes = std::fs::read(rr_model.trim()).unwrap();
     let session = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
     let meta = ModelMetadata::from_json(session.metadata().unwrap().custom(METADATA_KEY).as_deref()).unwrap();
-    assert_eq!(meta.raster_mode, Some(air2::contract::RasterMode::Rerasterized));
+    assert_eq!(meta.raster_mode, Some(air2_core::contract::RasterMode::Rerasterized));
 }

@@ -11,8 +11,8 @@
 use std::path::Path;
 use std::process::Command;
 
-use air2::fixture::{FixtureSpec, scenario};
-use air2::proto::waymo::Scenario;
+use air2_core::fixture::{FixtureSpec, scenario};
+use air2_core::proto::waymo::Scenario;
 
 const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
 
@@ -37,7 +37,7 @@ fn mixed_file(dir: &Path) -> std::path::PathBuf {
         with(8, "malformed", &|s| s.tracks[3].states[5].velocity_x = Some(f32::NAN)),
     ];
     let path = dir.join("mixed.tfrecord");
-    let mut w = air2::tfrecord::RecordWriter::create(&path).unwrap();
+    let mut w = air2_core::tfrecord::RecordWriter::create(&path).unwrap();
     for s in &scenes {
         w.write_scenario(s).unwrap();
     }
@@ -164,7 +164,7 @@ fn eval_calibrate_and_sensitivity_use_the_same_scenes() {
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(metrics["scenes"]["used"], 5);
     assert_eq!(metrics["air2"]["inputs"]["num_scenarios"], 5, "{}", metrics["air2"]["inputs"]);
-    let predicted = air2::motion_metrics::Predictions::load(out_dir.join("air2.predictions.json")).unwrap();
+    let predicted = air2_metrics::Predictions::load(out_dir.join("air2.predictions.json")).unwrap();
     let ids: Vec<&str> = predicted.scenarios.iter().map(|p| p.scenario_id.as_str()).collect();
     assert_eq!(ids, ["good-1", "good-2", "good-3", "background-glitch", "no-objects-of-interest"]);
 
@@ -186,7 +186,7 @@ fn eval_calibrate_and_sensitivity_use_the_same_scenes() {
     ]);
     assert!(out.contains(line), "{out}");
     assert_warned(&err, &PAIR_SKIPS);
-    let meta = air2::contract::ModelMetadata::from_onnx(&std::fs::read(&cal).unwrap()).unwrap();
+    let meta = air2_core::contract::ModelMetadata::from_onnx(&std::fs::read(&cal).unwrap()).unwrap();
     let fit = &meta.training["calibration"];
     assert_eq!((fit["scenes"].as_u64(), fit["scenes_skipped"].as_u64()), (Some(5), Some(3)), "{fit}");
 

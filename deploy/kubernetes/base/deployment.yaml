@@ -90,7 +90,7 @@ spec:
                   resource: limits.cpu
                   divisor: "1"
           # requests = limits: Guaranteed QoS, no CPU overcommit under a
-          # latency target. Sizing: README, "Operations".
+          # latency target. Sizing: docs/operations.md#metrics-and-sizing.
           resources:
             requests:
               cpu: "2"

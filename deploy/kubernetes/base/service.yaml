@@ -5,8 +5,8 @@
 # connection for all its requests. Alternatives: an L7 proxy or mesh that
 # balances per request (Envoy, Linkerd, Istio); a mesh balances the traffic
 # of a normal ClusterIP Service, so add one next to this (the same file
-# without `clusterIP: None`, another name) for meshed clients. README,
-# "Operations".
+# without `clusterIP: None`, another name) for meshed clients. See
+# docs/operations.md#scaling-out.
 apiVersion: v1
 kind: Service
 metadata:

@@ -2,7 +2,7 @@
 //! crosswalks, stop signs, speed bumps and signal-controlled lanes, built by
 //! the templates in local coordinates and written as WOMD `MapFeature`s.
 
-use air2::proto::waymo::{
+use air2_core::proto::waymo::{
     self, BoundarySegment, Crosswalk, Driveway, LaneCenter, LaneNeighbor, MapFeature, MapPoint, RoadEdge, RoadLine,
     SpeedBump, StopSign, map_feature::FeatureData,
 };

@@ -1,23 +1,30 @@
 //! `air2-train simulate`: interactive traffic scenarios written as WOMD
 //! `Scenario` records, so everything downstream runs unchanged on them.
 //!
-//! One scenario = one map template (see [`templates`]) with randomised
-//! geometry, an interacting pair resolving a conflict by noisy gap acceptance
-//! (see [`traffic`]), background traffic, signals, noise and the occasional
-//! invalid step, in a random world frame. Scenario `i` of a run with seed `S`
-//! depends only on (S, i), so files are reproducible and can be generated in
-//! parallel. A scenario whose ground truth has two boxes overlapping at any
-//! step is thrown away and drawn again.
+//! One scenario = one situation ([`Template`], each set up by its own type
+//! in [`situations`]) on one of its map templates (see [`templates`]) with
+//! randomised geometry, an interacting pair resolving a conflict by noisy gap
+//! acceptance (see [`traffic`]), background traffic, signals, noise and the
+//! occasional invalid step, in a random world frame. Scenario `i` of a run
+//! with seed `S` depends only on (S, i), so files are reproducible and can be
+//! generated in parallel. A scenario whose ground truth has two boxes
+//! overlapping at any step is thrown away and drawn again.
+//!
+//! (S, i) means the same scene only while every random number is drawn in
+//! the same order: moving a draw, even to tidy code, changes every file.
+//! `simulated_bytes_are_unchanged` in `trainer/tests/simulate.rs` holds the
+//! bytes of one run.
 
 pub mod geometry;
 pub mod map;
 pub mod picture;
+mod situations;
 pub mod templates;
 pub mod traffic;
 
 use std::f64::consts::PI;
 
-use air2::proto::waymo::{
+use air2_core::proto::waymo::{
     self, DynamicMapState, MapPoint, ObjectState, RequiredPrediction, Scenario, Track, TrafficSignalLaneState,
 };
 use rand::seq::SliceRandom;
@@ -26,7 +33,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use geometry::{P2, boxes_overlap};
-use templates::{Layout, Maneuver, MapKind, Route};
+use situations::Pair;
+use templates::{Layout, MapKind, Route};
 use traffic::{Agent, Conflict, GapAcceptance, Kind, STEPS, StopLine, World, conflict_zone, reach};
 
 const CURRENT: usize = 10;
@@ -48,26 +56,6 @@ pub enum Template {
     CyclistLeftTurn,
     /// A pair whose paths do not meet (as WOMD has too).
     Independent,
-}
-
-impl Template {
-    fn map(self, rng: &mut ChaCha8Rng) -> MapKind {
-        let one_of = |opts: &[MapKind], rng: &mut ChaCha8Rng| opts[rng.random_range(0..opts.len())];
-        match self {
-            Self::UnprotectedLeft => one_of(&[MapKind::Signal4, MapKind::Signal4, MapKind::StopT], rng),
-            Self::RightTurnPedestrian => one_of(&[MapKind::Signal4, MapKind::StopT], rng),
-            Self::RightTurnCyclist | Self::CyclistLeftTurn => MapKind::Signal4,
-            Self::StopSign | Self::CyclistStopSign => MapKind::StopT,
-            Self::AllWayStop => MapKind::AllWay4,
-            Self::Merge => MapKind::Merge,
-            Self::LaneChange => MapKind::Multilane,
-            Self::Following => one_of(&[MapKind::Multilane, MapKind::Signal4, MapKind::Midblock], rng),
-            Self::PedestrianCrossing => MapKind::Midblock,
-            Self::Independent => {
-                one_of(&[MapKind::Signal4, MapKind::StopT, MapKind::Midblock, MapKind::Multilane], rng)
-            }
-        }
-    }
 }
 
 /// What was generated, for `--stats` and for people.
@@ -150,6 +138,7 @@ fn pick_template(rng: &mut ChaCha8Rng) -> (Template, Kind) {
     (opts[rng.random_range(0..opts.len())], class)
 }
 
+/// A vehicle's (length, width): 8% are trucks.
 fn vehicle_size(rng: &mut ChaCha8Rng) -> (f64, f64) {
     if rng.random_bool(0.08) {
         (rng.random_range(7.0..11.0), rng.random_range(2.4..2.6))
@@ -165,16 +154,13 @@ fn pedestrian(rng: &mut ChaCha8Rng, path: &geometry::Path, v: f64) -> Agent {
 }
 
 /// A cyclist of random size riding `route` at `v`.
-fn cyclist(layout: &Layout, route: &Route, rng: &mut ChaCha8Rng, v: f64) -> Agent {
+fn cyclist(route: &Route, rng: &mut ChaCha8Rng, v: f64) -> Agent {
     let size = (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8));
-    agent_on(layout, route, Kind::Cyclist, size, 0.0, v, v)
+    agent_on(route, Kind::Cyclist, size, 0.0, v, v)
 }
 
-fn speed_limit(layout: &Layout, r: &Route) -> f64 {
-    layout.map.get(r.pieces[0].0).speed_limit_mph * 0.44704 * layout.flow
-}
-
-fn agent_on(layout: &Layout, r: &Route, kind: Kind, size: (f64, f64), s: f64, v: f64, v_des: f64) -> Agent {
+/// An agent on route `r`, held by the route's stop sign or signal if it has one.
+fn agent_on(r: &Route, kind: Kind, size: (f64, f64), s: f64, v: f64, v_des: f64) -> Agent {
     let mut a = Agent::new(kind, size.0, size.1, r.path.clone(), s, v, v_des);
     a.pieces = r.pieces.clone();
     if let Some(stop) = r.stop_at {
@@ -184,7 +170,6 @@ fn agent_on(layout: &Layout, r: &Route, kind: Kind, size: (f64, f64), s: f64, v:
             a.stop_line = Some(StopLine::Signal { s: stop, lane });
         }
     }
-    let _ = layout;
     a
 }
 
@@ -200,415 +185,89 @@ fn full_zone(a: &Agent, b: &Agent) -> Option<[(f64, f64); 2]> {
     conflict_zone(a, b, (0.0, a.path.length()), (0.0, b.path.length()))
 }
 
+/// One try at a scenario of `template`: its pair (see [`situations`]) on a
+/// fresh map, the rest of the scene around them, 9.1 s of traffic. None
+/// when something does not hold (the map has no place for the pair, the
+/// pair leaves the map or misses its conflict, two boxes overlap): the
+/// scenario is drawn again.
 fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64) -> Option<(Scenario, Summary)> {
-    let map_kind = template.map(rng);
+    let situation = template.situation(class);
+    let map_kind = situation.map(rng);
     let layout = templates::build(rng, map_kind);
-    let mut agents: Vec<Agent> = Vec::new();
-    let n01 = |rng: &mut ChaCha8Rng, sd: f64| Normal::new(0.0, sd).unwrap().sample(rng);
-    let aggressiveness = n01(rng, 0.8);
     let mut gap = GapAcceptance {
         yielder: 0,
         critical_gap: 2.5,
-        aggressiveness,
+        aggressiveness: n(rng, 0.8),
         noise: 0.6,
         hesitation_probability: 0.06,
         all_way: false,
     };
-    let routes = &layout.routes;
-    let pick = |rng: &mut ChaCha8Rng, f: &dyn Fn(&Route) -> bool| {
-        let v: Vec<&Route> = routes.iter().filter(|r| f(r)).collect();
-        (!v.is_empty()).then(|| v[rng.random_range(0..v.len())].clone())
-    };
-    let mut hidden_conflict = true;
-    let mut yellow_at: Option<f64> = None;
-    // The pair's light is red until this many seconds after the current step.
-    let mut green_at: Option<f64> = None;
-    // A queue of standing vehicles behind pair agent A on this route.
-    let mut queue_behind: Option<Route> = None;
-    // The pair: A (index 0) and B (index 1).
-    match template {
-        Template::UnprotectedLeft
-        | Template::CyclistLeftTurn
-        | Template::RightTurnPedestrian
-        | Template::RightTurnCyclist => {
-            let left = matches!(template, Template::UnprotectedLeft | Template::CyclistLeftTurn);
-            let maneuver = if left { Maneuver::Left } else { Maneuver::Right };
-            let ra = pick(rng, &|r| r.maneuver == maneuver && !r.bike && !r.stop_sign)?;
-            let speed = speed_limit(&layout, &ra);
-            let size = vehicle_size(rng);
-            let v = rng.random_range(0.5..0.9) * speed;
-            let mut a = agent_on(&layout, &ra, Kind::Vehicle, size, 0.0, v, speed * rng.random_range(0.85..1.05));
-            let stop = ra.stop_at.unwrap();
-            let eta_a = rng.random_range(1.5..4.5);
-            let b = match template {
-                Template::CyclistLeftTurn => {
-                    // An oncoming cyclist going straight in the bike lane.
-                    let h_a = ra.path.heading(stop);
-                    let rb = pick(rng, &|r| {
-                        r.bike && {
-                            let s = r.stop_at.unwrap_or(0.0);
-                            geometry::wrap(r.path.heading(s) - h_a - PI).abs() < 0.5
-                        }
-                    })?;
-                    let vc = rng.random_range(3.5..6.5);
-                    let mut b = cyclist(&layout, &rb, rng, vc);
-                    b.stop_line = None;
-                    b
-                }
-                Template::UnprotectedLeft => {
-                    // Oncoming: the straight route arriving from the opposite leg.
-                    let h_a = ra.path.heading(stop);
-                    let rb = pick(rng, &|r| {
-                        r.maneuver == Maneuver::Straight && !r.bike && !r.stop_sign && {
-                            let s = r.stop_at.unwrap_or(0.0);
-                            geometry::wrap(r.path.heading(s) - h_a - PI).abs() < 0.5
-                        }
-                    })?;
-                    let sb = speed_limit(&layout, &rb);
-                    agent_on(
-                        &layout,
-                        &rb,
-                        Kind::Vehicle,
-                        vehicle_size(rng),
-                        0.0,
-                        sb * rng.random_range(0.8..1.0),
-                        sb * rng.random_range(0.9..1.1),
-                    )
-                }
-                Template::RightTurnPedestrian => {
-                    let exit_leg = ra.exit_leg?;
-                    let walks: Vec<_> = layout.walks.iter().filter(|w| w.leg == exit_leg).collect();
-                    let w = walks[rng.random_range(0..walks.len())].clone();
-                    let vp = rng.random_range(1.0..1.6);
-                    pedestrian(rng, &w.path, vp)
-                }
-                _ => {
-                    let rb = pick(rng, &|r| r.bike && r.approach == ra.approach)?;
-                    let vc = rng.random_range(3.5..6.5);
-                    let mut b = cyclist(&layout, &rb, rng, vc);
-                    b.stop_line = None;
-                    b
-                }
-            };
-            let z = full_zone(&a, &b)?;
-            gap.critical_gap = rng.random_range(1.0..2.0);
-            let mut b = b;
-            let rb_stop = match (template, &b.stop_line) {
-                (Template::UnprotectedLeft, Some(StopLine::Signal { s, .. })) => Some(*s),
-                _ => None,
-            };
-            if layout.signal_cycle.is_some() && rng.random_bool(0.55) {
-                // Waiting at a red light (with a queue behind), which turns
-                // green `g` s after the current step.
-                let g = rng.random_range(0.3..4.0);
-                green_at = Some(g);
-                a.v = 0.0;
-                a.s = (stop - a.length / 2.0 - rng.random_range(0.3..1.5)).max(a.length);
-                let d = (z[0].0 - (a.s + a.length / 2.0)).max(0.0);
-                let eta = g + (2.0 * d / a.a_max).sqrt();
-                match rb_stop {
-                    // Oncoming traffic was held by the same red: B pulls
-                    // away from its own line at the same moment.
-                    Some(stop_b) if rng.random_bool(0.5) => {
-                        b.v = 0.0;
-                        b.s = (stop_b - b.length / 2.0 - rng.random_range(0.3..1.5)).max(b.length);
-                    }
-                    _ => place(&mut b, z[1].0, eta + gap.critical_gap + n01(rng, 1.2)),
-                }
-                queue_behind = Some(ra.clone());
-            } else {
-                place(&mut a, z[0].0, eta_a);
-                place(&mut b, z[1].0, eta_a + gap.critical_gap + n01(rng, 1.2));
-            }
-            agents.push(a);
-            agents.push(b);
-        }
-        Template::StopSign | Template::CyclistStopSign => {
-            let cyclist = template == Template::CyclistStopSign;
-            let ra = pick(rng, &|r| r.stop_sign && !r.bike)?;
-            let (kind, size, vmax) = if cyclist {
-                (Kind::Cyclist, (rng.random_range(1.6..1.9), rng.random_range(0.6..0.8)), rng.random_range(3.5..6.0))
-            } else {
-                (Kind::Vehicle, vehicle_size(rng), speed_limit(&layout, &ra))
-            };
-            let stop = ra.stop_at.unwrap();
-            let mut a = agent_on(&layout, &ra, kind, size, 0.0, rng.random_range(0.0..0.5) * vmax, vmax);
-            a.s = (stop - size.0 / 2.0 - rng.random_range(1.0..15.0)).max(size.0);
-            if rng.random_bool(0.55) {
-                // Already stopped at the line, part of the way through its full stop.
-                a.v = 0.0;
-                a.s = (stop - size.0 / 2.0 - rng.random_range(0.3..2.0)).max(size.0);
-                a.stop_line = Some(StopLine::StopSign { s: stop, held: rng.random_range(0..8), released: false });
-            }
-            // B: a major-road route whose path meets A's.
-            let candidates: Vec<Route> = routes.iter().filter(|r| r.major && !r.bike).cloned().collect();
-            let mut found = None;
-            for rb in candidates.iter() {
-                let sb = speed_limit(&layout, rb);
-                let probe = agent_on(&layout, rb, Kind::Vehicle, (4.6, 1.9), 0.0, sb, sb);
-                let ra_reach = (a.s, (a.s + 60.0).min(a.path.length()));
-                if let Some(z) = conflict_zone(&a, &probe, ra_reach, (0.0, probe.path.length())) {
-                    found = Some((rb.clone(), z[1].0));
-                    if rng.random_bool(0.5) {
-                        break;
-                    }
-                }
-            }
-            let (rb, zone_b) = found?;
-            let sb = speed_limit(&layout, &rb);
-            let mut b = agent_on(
-                &layout,
-                &rb,
-                Kind::Vehicle,
-                vehicle_size(rng),
-                0.0,
-                sb * rng.random_range(0.8..1.0),
-                sb * rng.random_range(0.9..1.1),
-            );
-            gap.critical_gap = rng.random_range(1.5..3.0);
-            // A decides once it has stopped at the line for 1 s: time B so
-            // that its arrival is near A's critical gap after that moment.
-            let to_line = (stop - a.s - a.length / 2.0).max(0.0);
-            let release = to_line / (a.v / 2.0).max(1.0) + 1.5;
-            place(&mut b, zone_b, release + gap.critical_gap + n01(rng, 1.2));
-            agents.push(a);
-            agents.push(b);
-        }
-        Template::Merge | Template::LaneChange => {
-            let ra = pick(rng, &|r| r.maneuver == Maneuver::Merge)?;
-            let speed = speed_limit(&layout, &ra);
-            let mut a = agent_on(
-                &layout,
-                &ra,
-                Kind::Vehicle,
-                vehicle_size(rng),
-                0.0,
-                speed * rng.random_range(0.7..0.95),
-                speed * rng.random_range(0.9..1.05),
-            );
-            // B: on the lane A joins.
-            let target = ra.pieces.last().unwrap().0;
-            let rb = pick(rng, &|r| {
-                r.maneuver == Maneuver::Straight
-                    && r.pieces.iter().any(|p| p.0 == target || layout.map.get(p.0).exit.contains(&target))
-            })?;
-            let mut b = agent_on(
-                &layout,
-                &rb,
-                Kind::Vehicle,
-                vehicle_size(rng),
-                0.0,
-                speed * rng.random_range(0.75..1.0),
-                speed * rng.random_range(0.9..1.1),
-            );
-            let za = full_zone(&a, &b)?;
-            let eta = rng.random_range(1.5..5.0);
-            gap.critical_gap = rng.random_range(0.8..1.8);
-            place(&mut a, za[0].0, eta);
-            place(&mut b, za[1].0, eta + gap.critical_gap + n01(rng, 1.0));
-            agents.push(a);
-            agents.push(b);
-        }
-        Template::Following => {
-            let junction = layout.kind == MapKind::Signal4;
-            let turning = junction && rng.random_bool(0.6);
-            let r = pick(rng, &|r| {
-                (r.maneuver == Maneuver::Straight || (turning && r.maneuver != Maneuver::Merge))
-                    && !r.bike
-                    && !r.stop_sign
-                    && (junction || r.approach == 0)
-            })?;
-            let speed = speed_limit(&layout, &r);
-            let v = speed * rng.random_range(0.7..1.0);
-            let v_lead = v * rng.random_range(1.0..1.1);
-            // At a junction the leader meets a light turning yellow (stop or
-            // go); elsewhere it sometimes stops for something not modelled.
-            let lead_s = match r.stop_at {
-                Some(stop) if junction => stop - v * rng.random_range(2.0..6.0),
-                _ => rng.random_range(50.0..80.0),
-            };
-            let mut b = agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), lead_s, v, v_lead);
-            let mut a =
-                agent_on(&layout, &r, Kind::Vehicle, vehicle_size(rng), 0.0, v, v_lead * rng.random_range(0.97..1.1));
-            a.s = b.s - (a.length + b.length) / 2.0 - v * rng.random_range(1.6..3.0) - 2.0;
-            if junction && rng.random_bool(0.65) {
-                // Both queued at a red light that turns green.
-                green_at = Some(rng.random_range(0.3..4.0));
-                let stop = r.stop_at.unwrap_or(lead_s + 10.0);
-                b.v = 0.0;
-                a.v = 0.0;
-                b.s = (stop - b.length / 2.0 - rng.random_range(0.3..1.5)).max(b.length + a.length + 4.0);
-                a.s = b.s - (a.length + b.length) / 2.0 - rng.random_range(1.5..3.5);
-                queue_behind = Some(r.clone());
-            } else if junction {
-                yellow_at = Some(rng.random_range(2.0..5.0));
-            } else if rng.random_bool(0.5) {
-                b.hidden_stop = Some((b.s + v * rng.random_range(2.0..5.0) + 10.0, rng.random_range(45..85)));
-            } else if rng.random_bool(0.6) {
-                // The leader changes its mind about its speed; the follower follows.
-                b.retarget = Some((rng.random_range(12..60), b.v_desired * rng.random_range(0.5..1.3)));
-            }
-            hidden_conflict = false;
-            agents.push(a);
-            agents.push(b);
-        }
-        Template::AllWayStop => {
-            let ra = pick(rng, &|r| r.stop_sign && !r.bike)?;
-            let rb = pick(rng, &|r| r.stop_sign && !r.bike && r.approach != ra.approach)?;
-            let mut pair_agents = Vec::new();
-            let lead = rng.random_range(0.0..2.5);
-            for (k, r) in [&ra, &rb].into_iter().enumerate() {
-                let speed = speed_limit(&layout, r);
-                let v = rng.random_range(0.3..0.7) * speed;
-                let mut x = agent_on(&layout, r, Kind::Vehicle, vehicle_size(rng), 0.0, v, speed);
-                let arrive = 1.0 + if k == 0 { lead } else { rng.random_range(0.0..2.5) };
-                // Decelerating to the line: distance about v t / 2.
-                x.s = (r.stop_at.unwrap() - x.length / 2.0 - v * arrive / 2.0).max(x.length);
-                if k == 0 && rng.random_bool(0.5) {
-                    // Already stopped at its line.
-                    x.v = 0.0;
-                    x.s = (r.stop_at.unwrap() - x.length / 2.0 - rng.random_range(0.3..2.0)).max(x.length);
-                    let stop = r.stop_at.unwrap();
-                    x.stop_line = Some(StopLine::StopSign { s: stop, held: rng.random_range(0..8), released: false });
-                }
-                pair_agents.push(x);
-            }
-            full_zone(&pair_agents[0], &pair_agents[1])?;
-            gap.all_way = true;
-            agents.extend(pair_agents);
-        }
-        Template::Independent => {
-            let mut a = match class {
-                Kind::Pedestrian if !layout.walks.is_empty() => {
-                    let w = &layout.walks[rng.random_range(0..layout.walks.len())];
-                    let vp = rng.random_range(0.9..1.6);
-                    let mut a = pedestrian(rng, &w.path, vp);
-                    a.s = rng.random_range(0.5..5.0);
-                    a
-                }
-                Kind::Pedestrian => return None,
-                Kind::Cyclist => {
-                    let r = pick(rng, &|r| r.bike).or_else(|| pick(rng, &|r| !r.bike && !r.stop_sign))?;
-                    let vc = rng.random_range(3.0..6.0);
-                    let mut a = cyclist(&layout, &r, rng, vc);
-                    a.s = rng.random_range(5.0..r.path.length() * 0.3);
-                    a
-                }
-                Kind::Vehicle => {
-                    let turn = rng.random_bool(0.7);
-                    let r =
-                        pick(rng, &|r| !r.bike && (!turn || matches!(r.maneuver, Maneuver::Left | Maneuver::Right)))
-                            .or_else(|| pick(rng, &|r| !r.bike))?;
-                    let speed = speed_limit(&layout, &r);
-                    let mut a = agent_on(
-                        &layout,
-                        &r,
-                        Kind::Vehicle,
-                        vehicle_size(rng),
-                        0.0,
-                        speed * rng.random_range(0.6..1.0),
-                        speed,
-                    );
-                    a.s = match r.stop_at {
-                        Some(stop) if turn => (stop - a.length / 2.0 - rng.random_range(0.0..35.0)).max(a.length),
-                        _ => rng.random_range(5.0..r.path.length() * 0.3),
-                    };
-                    a
-                }
-            };
-            let turn = rng.random_bool(0.7);
-            let rb = pick(rng, &|r| !r.bike && (!turn || matches!(r.maneuver, Maneuver::Left | Maneuver::Right)))
-                .or_else(|| pick(rng, &|r| !r.bike))?;
-            let speed = speed_limit(&layout, &rb);
-            let mut b = agent_on(
-                &layout,
-                &rb,
-                Kind::Vehicle,
-                vehicle_size(rng),
-                0.0,
-                speed * rng.random_range(0.6..1.0),
-                speed,
-            );
-            b.s = match rb.stop_at {
-                Some(stop) if turn => (stop - b.length / 2.0 - rng.random_range(0.0..35.0)).max(b.length),
-                _ => rng.random_range(5.0..rb.path.length() * 0.3),
-            };
-            // Often one of them is pulling away from a standstill.
-            for x in [&mut a, &mut b] {
-                if x.kind != Kind::Pedestrian && rng.random_bool(0.3) {
-                    x.v = x.v_desired * rng.random_range(0.0..0.3);
-                }
-            }
-            let shared = a.pieces.iter().any(|p| b.pieces.iter().any(|q| q.0 == p.0));
-            if shared || full_zone(&a, &b).is_some() {
-                return None;
-            }
-            hidden_conflict = false;
-            agents.push(a);
-            agents.push(b);
-        }
-        Template::PedestrianCrossing => {
-            let w = layout.walks[rng.random_range(0..layout.walks.len())].clone();
-            let vp = rng.random_range(1.0..1.6);
-            let mut a = pedestrian(rng, &w.path, vp);
-            let eta = rng.random_range(0.5..3.0);
-            let rb = pick(rng, &|r| r.maneuver == Maneuver::Straight)?;
-            let sb = speed_limit(&layout, &rb);
-            let mut b = agent_on(
-                &layout,
-                &rb,
-                Kind::Vehicle,
-                vehicle_size(rng),
-                0.0,
-                sb * rng.random_range(0.8..1.0),
-                sb * rng.random_range(0.9..1.1),
-            );
-            let za = full_zone(&a, &b)?;
-            gap.critical_gap = rng.random_range(1.5..3.0);
-            place(&mut a, za[0].0, eta);
-            place(&mut b, za[1].0, eta + gap.critical_gap + n01(rng, 1.2));
-            agents.push(a);
-            agents.push(b);
-        }
-    }
-    let pair = [0usize, 1usize];
+    let Pair { a, b, green_at, yellow_at, queue_behind } = situation.pair(rng, &layout, &mut gap)?;
+    let mut agents = vec![a, b];
     // The pair must be on the map for all 91 steps.
     if agents.iter().any(|a| a.s < 0.0 || a.s + a.v.max(a.v_desired) * 9.5 + a.length > a.path.length()) {
         return None;
     }
-
     // Gentle changes of desired speed (most real futures are not at one speed).
     for a in agents.iter_mut() {
         if a.retarget.is_none() && a.kind != Kind::Pedestrian && rng.random_bool(0.45) {
             a.retarget = Some((rng.random_range(12..70), a.v_desired * rng.random_range(0.75..1.5)));
         }
     }
-    // A queue of standing vehicles behind A at the red light.
     if let Some(route) = &queue_behind {
-        let speed = speed_limit(&layout, route);
-        for _ in 0..rng.random_range(0..=3) {
-            let last = agents.last().unwrap();
-            let (front_s, front_len) =
-                if agents.len() == 2 { (agents[0].s, agents[0].length) } else { (last.s, last.length) };
-            let size = vehicle_size(rng);
-            let mut q = agent_on(&layout, route, Kind::Vehicle, size, 0.0, 0.0, speed * rng.random_range(0.8..1.05));
-            q.s = front_s - (front_len + size.0) / 2.0 - rng.random_range(1.5..3.5);
-            if q.s < size.0 {
-                break;
-            }
-            agents.push(q);
-        }
+        queue(rng, &layout, route, &mut agents);
     }
+    background(rng, &layout, &mut agents)?;
+    roadside(rng, &layout, &mut agents);
+    // Everyone but the pair pulls away at a pace of their own.
+    for a in agents.iter_mut().skip(2) {
+        a.a_max *= rng.random_range(0.75..1.3);
+    }
+    let pair_gap = situation.gap_acceptance().then_some(gap);
+    let conflicts = conflicts(&agents, pair_gap.as_ref());
+    if pair_gap.is_some() && !conflicts.iter().any(|c| c.pair.is_some()) {
+        return None;
+    }
+    let signal_go = signals(&layout, &agents[0], green_at, yellow_at);
+    let mut world = World { agents, conflicts, signal_go, pair: [0, 1], decision: Default::default() };
+    world.run(rng);
+    // Physics: no two boxes may overlap at any step; and the pair is there throughout.
+    let agents = &world.agents;
+    if boxes_ever_overlap(agents) || agents[..2].iter().any(|a| a.states.iter().any(|s| s.is_none())) {
+        return None;
+    }
+    Some(write_scenario(rng, &layout, &world, template, index))
+}
 
-    // Background traffic.
+/// A queue of 0–3 standing vehicles behind pair agent A at its red light, on
+/// A's `route`.
+fn queue(rng: &mut ChaCha8Rng, layout: &Layout, route: &Route, agents: &mut Vec<Agent>) {
+    let speed = layout.speed_limit(route);
+    for _ in 0..rng.random_range(0..=3) {
+        let last = agents.last().unwrap();
+        let (front_s, front_len) =
+            if agents.len() == 2 { (agents[0].s, agents[0].length) } else { (last.s, last.length) };
+        let size = vehicle_size(rng);
+        let mut q = agent_on(route, Kind::Vehicle, size, 0.0, 0.0, speed * rng.random_range(0.8..1.05));
+        q.s = front_s - (front_len + size.0) / 2.0 - rng.random_range(1.5..3.5);
+        if q.s < size.0 {
+            break;
+        }
+        agents.push(q);
+    }
+}
+
+/// Background traffic: 3–16 tries at a moving vehicle, a pedestrian on a
+/// walk, a cyclist or a parked car, each kept if it stays out of the pair's
+/// way and clear of everyone. None when the map has no route for a vehicle.
+fn background(rng: &mut ChaCha8Rng, layout: &Layout, agents: &mut Vec<Agent>) -> Option<()> {
     let n_background = rng.random_range(3..=16);
     for _ in 0..n_background {
         let r: f64 = rng.random();
         let mut b = if r < 0.62 {
-            let route = pick(rng, &|r| !r.bike)?;
-            let speed = speed_limit(&layout, &route);
+            let route = layout.pick_route(rng, |r| !r.bike)?;
+            let speed = layout.speed_limit(&route);
             let mut b = agent_on(
-                &layout,
                 &route,
                 Kind::Vehicle,
                 vehicle_size(rng),
@@ -626,9 +285,9 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
             b.parked = rng.random_bool(0.3);
             b
         } else if r < 0.87 {
-            let route = pick(rng, &|r| r.bike).or_else(|| pick(rng, &|r| !r.bike))?;
+            let route = layout.pick_route(rng, |r| r.bike).or_else(|| layout.pick_route(rng, |r| !r.bike))?;
             let vc = rng.random_range(3.0..6.0);
-            let mut b = cyclist(&layout, &route, rng, vc);
+            let mut b = cyclist(&route, rng, vc);
             b.s = rng.random_range(5.0..route.path.length() * 0.6);
             b
         } else if !layout.parking.is_empty() {
@@ -670,13 +329,13 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
             agents.push(b);
         }
     }
+    Some(())
+}
 
-    roadside(rng, &layout, &mut agents);
-    for a in agents.iter_mut().skip(2) {
-        a.a_max *= rng.random_range(0.75..1.3);
-    }
-
-    // Conflicts between every two moving agents whose paths meet.
+/// Conflicts between every two moving agents whose paths meet; the pair's
+/// (agents 0 and 1) is decided by `pair_gap` where the template has the
+/// pair resolve it by gap acceptance, first come, first served otherwise.
+fn conflicts(agents: &[Agent], pair_gap: Option<&GapAcceptance>) -> Vec<Conflict> {
     let mut conflicts = Vec::new();
     for i in 0..agents.len() {
         for j in i + 1..agents.len() {
@@ -685,63 +344,59 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
                 continue;
             }
             if let Some(zones) = conflict_zone(a, b, reach(a), reach(b)) {
-                let is_pair = i == 0 && j == 1 && hidden_conflict;
                 conflicts.push(Conflict {
                     agents: [i, j],
                     zones,
                     first: None,
-                    pair: is_pair.then(|| gap.clone()),
+                    pair: pair_gap.filter(|_| (i, j) == (0, 1)).cloned(),
                     hesitate_until: 0,
                     decided_at: None,
                 });
             }
         }
     }
-    if hidden_conflict && !conflicts.iter().any(|c| c.pair.is_some()) {
-        return None;
-    }
+    conflicts
+}
 
+/// Signal state per step and lane, (may go, caution). For the signalised
+/// templates the group of pair agent A's approach (`a`) is green from the
+/// start, unless it turns yellow `yellow_at` s into the scene or is red
+/// until `green_at` s after the current step.
+fn signals(
+    layout: &Layout,
+    a: &Agent,
+    green_at: Option<f64>,
+    yellow_at: Option<f64>,
+) -> Box<dyn Fn(usize, i64) -> (bool, bool)> {
     let cycle = layout.signal_cycle;
     let groups: std::collections::HashMap<i64, usize> = layout.map.signals.iter().map(|s| (s.lane, s.group)).collect();
-    // For the signalised templates the pair's approach has green throughout.
-    let pair_group = agents[0].pieces.iter().find_map(|p| groups.get(&p.0).copied()).unwrap_or(0);
-    let signal_state = move |t: usize, lane: i64| -> (bool, bool) {
+    let pair_group = a.pieces.iter().find_map(|p| groups.get(&p.0).copied()).unwrap_or(0);
+    Box::new(move |t: usize, lane: i64| -> (bool, bool) {
         let Some((green, _)) = cycle else { return (true, false) };
         let group = groups.get(&lane).copied().unwrap_or(0);
-        // The pair's group turns yellow at `yellow_at` s when asked to, or
-        // is red until `green_at` s after the current step.
         let shift = match green_at {
             Some(g) => -(CURRENT as f64 * traffic::DT + g),
             None => yellow_at.map_or(0.0, |y| green - y),
         };
         phase(green, t, group, pair_group, shift)
-    };
-    let mut world = World { agents, conflicts, signal_go: Box::new(signal_state), pair, decision: Default::default() };
-    world.run(rng);
+    })
+}
 
-    // Physics: no two boxes may overlap at any step.
-    let agents = &world.agents;
-    for t in 0..STEPS {
-        for i in 0..agents.len() {
-            let Some((pi, hi, _)) = agents[i].states[t] else { continue };
-            for j in i + 1..agents.len() {
-                let Some((pj, hj, _)) = agents[j].states[t] else { continue };
-                if geometry::dist(pi, pj) < 15.0
+/// Whether two agents' (ground-truth) boxes overlap at some step.
+fn boxes_ever_overlap(agents: &[Agent]) -> bool {
+    (0..STEPS).any(|t| {
+        (0..agents.len()).any(|i| {
+            let Some((pi, hi, _)) = agents[i].states[t] else { return false };
+            (i + 1..agents.len()).any(|j| {
+                let Some((pj, hj, _)) = agents[j].states[t] else { return false };
+                geometry::dist(pi, pj) < 15.0
                     && boxes_overlap(
                         (pi, hi, agents[i].length, agents[i].width),
                         (pj, hj, agents[j].length, agents[j].width),
                     )
-                {
-                    return None;
-                }
-            }
-        }
-    }
-    // The pair is there throughout.
-    if pair.iter().any(|&k| agents[k].states.iter().any(|s| s.is_none())) {
-        return None;
-    }
-    Some(write_scenario(rng, &layout, &world, template, index))
+            })
+        })
+    })
 }
 
 /// Off the lanes, beside the road edges: parked cars (kerbside, in lots and

@@ -1,8 +1,8 @@
 //! A top-down picture of a scenario for people: the map, every agent's whole
 //! recorded track (the pair in red and cyan, others grey) and the boxes at
-//! the current step, north up. Used for the README's template gallery.
+//! the current step, north up. Used for the template gallery of docs/simulator.md.
 
-use air2::scene::{FeatureKind, Scene};
+use air2_core::scene::{FeatureKind, Scene};
 use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
 const SIZE: u32 = 600;

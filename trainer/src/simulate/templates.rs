@@ -77,6 +77,20 @@ pub struct Layout {
     pub flow: f64,
 }
 
+impl Layout {
+    /// One of the routes `accept` takes, drawn uniformly; None (and no draw)
+    /// when it takes none.
+    pub fn pick_route<R: Rng>(&self, rng: &mut R, accept: impl Fn(&Route) -> bool) -> Option<Route> {
+        let routes: Vec<&Route> = self.routes.iter().filter(|r| accept(r)).collect();
+        (!routes.is_empty()).then(|| routes[rng.random_range(0..routes.len())].clone())
+    }
+
+    /// Today's desired speed (m/s) on route `r`: its first lane's limit times [`Layout::flow`].
+    pub fn speed_limit(&self, r: &Route) -> f64 {
+        self.map.get(r.pieces[0].0).speed_limit_mph * 0.44704 * self.flow
+    }
+}
+
 fn route_from(map: &Map, lanes: &[i64], approach: usize, maneuver: Maneuver) -> Route {
     let layout_path = map.route(lanes);
     let mut pieces = Vec::new();

@@ -7,7 +7,7 @@ spec:
     spec:
       containers:
         - name: air2
-          # Placeholder sizing until measured (README, "Operations", sizing);
+          # Placeholder sizing until measured (docs/operations.md#metrics-and-sizing);
           # INTRA_THREADS and RASTER_WORKERS follow the CPU limit (base).
           resources:
             requests:

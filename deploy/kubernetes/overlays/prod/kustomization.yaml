@@ -2,7 +2,7 @@
 #   kubectl create namespace air2
 #   kubectl apply -k deploy/kubernetes/overlays/prod
 # Set the image to your registry's (newName) and release (newTag). Model
-# upgrades and rollback: README, "Operations".
+# upgrades and rollback: docs/operations.md#upgrading-and-rolling-back-models.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: air2
