@@ -447,9 +447,7 @@ fn changed_fields(a: &ModelMetadata, b: &ModelMetadata) -> Vec<String> {
 
 #[cfg(test)]
 mod tests {
-    /// The shipped models (the server embeds the same files).
-    const DEFAULT_AIR: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/air.onnx"));
-    const DEFAULT_AIR2: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/air2.onnx"));
+    use crate::fixture::{SHIPPED_AIR as DEFAULT_AIR, SHIPPED_AIR2 as DEFAULT_AIR2};
 
     /// An ONNX file with an empty graph and no metadata.
     fn bare_onnx() -> Vec<u8> {

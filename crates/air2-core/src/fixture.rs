@@ -370,6 +370,11 @@ pub fn scenario(spec: &FixtureSpec) -> Scenario {
     }
 }
 
+/// The shipped models' files (the server embeds the same ones), for tests
+/// and fuzz checks that need a real model's contract.
+pub const SHIPPED_AIR: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/air.onnx"));
+pub const SHIPPED_AIR2: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/air2.onnx"));
+
 /// A file or folder of the project machines' read-only data (`../shared`
 /// beside the clone), or `None` after saying why when this clone has none.
 /// Under `CI` (set, and not `0` or `false`) a missing path fails the test

@@ -37,9 +37,8 @@ use crate::scene::{FUTURE_STEPS, Limits, Scene, womd_to_snapshot};
 use crate::tensors::{AirSpec, JointSpec, Outputs, Rows};
 use crate::tfrecord::{RecordReader, RecordWriter};
 
-/// The shipped models, whose contracts (not weights) shape the inputs here.
-const DEFAULT_AIR: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/air.onnx"));
-const DEFAULT_AIR2: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/air2.onnx"));
+// The shipped models, whose contracts (not weights) shape the inputs here.
+use crate::fixture::{SHIPPED_AIR as DEFAULT_AIR, SHIPPED_AIR2 as DEFAULT_AIR2};
 
 struct Specs {
     air: AirSpec,
