@@ -45,13 +45,14 @@ fn scene(map: Vec<api::Point2>) -> api::Scene {
     }
 }
 
-fn request(scene: api::Scene) -> Vec<u8> {
+fn request(scene: api::Scene) -> prost::bytes::Bytes {
     api::PredictInteractionRequest {
         scene: Some(api::SceneInput { scene: Some(api::scene_input::Scene::Snapshot(scene)) }),
         agent_ids: vec![1, 2],
         options: None,
     }
     .encode_to_vec()
+    .into()
 }
 
 fn bench(c: &mut Criterion) {

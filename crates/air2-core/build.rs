@@ -24,5 +24,10 @@ fn main() {
     let descriptor = out.join("air2_descriptor.bin");
     std::fs::write(&descriptor, fds.encode_to_vec()).unwrap();
     println!("cargo:descriptor_set={}", descriptor.display());
-    prost_build::Config::new().compile_fds(fds).expect("generated code must be written");
+    prost_build::Config::new()
+        // A request's WOMD scenario (~1 MB for a real scene) is decoded as a
+        // slice of the request's own buffer, not copied out of it.
+        .bytes([".air2.v1.SceneInput.womd_scenario"])
+        .compile_fds(fds)
+        .expect("generated code must be written");
 }

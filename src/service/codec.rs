@@ -85,7 +85,7 @@ impl<M: Message + Default> Encoded<M> {
         Self::new(message.encode_to_vec().into())
     }
 
-    pub fn bytes(&self) -> &[u8] {
+    pub fn bytes(&self) -> &bytes::Bytes {
         &self.bytes
     }
 

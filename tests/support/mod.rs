@@ -99,7 +99,7 @@ pub fn womd_records() -> Vec<Vec<u8>> {
 
 pub fn womd_request(record: &[u8]) -> api::PredictInteractionRequest {
     api::PredictInteractionRequest {
-        scene: Some(api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(record.to_vec())) }),
+        scene: Some(api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(record.to_vec().into())) }),
         agent_ids: vec![],
         options: None,
     }

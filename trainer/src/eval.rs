@@ -87,7 +87,7 @@ fn points(t: Option<&api::Trajectory>) -> Vec<[f64; 2]> {
 }
 
 fn scene_input(c: &Case) -> Option<api::SceneInput> {
-    Some(api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(c.record.clone())) })
+    Some(api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(c.record.clone().into())) })
 }
 
 async fn joint(p: &Pipeline, c: &Case) -> anyhow::Result<ScenarioPrediction> {

@@ -56,7 +56,7 @@ fn main() -> anyhow::Result<()> {
         let bytes = s.encode_to_vec();
         fs::write(
             req_dir.join(format!("womd-{seed}.pb")),
-            request(api::scene_input::Scene::WomdScenario(bytes.clone()), vec![]),
+            request(api::scene_input::Scene::WomdScenario(bytes.clone().into()), vec![]),
         )?;
         let snap = womd_to_snapshot(&s, "scenario")?;
         fs::write(req_dir.join(format!("snapshot-{seed}.pb")), request(api::scene_input::Scene::Snapshot(snap), ids))?;

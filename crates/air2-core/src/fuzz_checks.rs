@@ -33,6 +33,7 @@ use crate::prepare::{prepare_interaction, prepare_motion, rerasterize};
 use crate::proto::air2::v1 as api;
 use crate::proto::waymo::Scenario;
 use crate::raster::DrawBudget;
+use crate::scene::decode::{Horizon, decode_scenario, reference_decode};
 use crate::scene::{FUTURE_STEPS, Limits, Scene, womd_to_snapshot};
 use crate::tensors::{AirSpec, JointSpec, Outputs, Rows};
 use crate::tfrecord::{RecordReader, RecordWriter};
@@ -85,8 +86,9 @@ pub fn request(data: &[u8]) -> bool {
     let seed = data.first().copied().unwrap_or(0);
     // The server's budget: whatever the bytes, an image's work is bounded.
     let budget = DrawBudget::new(crate::raster::DEFAULT_MAX_DRAWN_PIXELS, None);
+    let bytes = prost::bytes::Bytes::copy_from_slice(data);
     for joint in [&s.green, &s.rerasterized] {
-        let Ok(p) = prepare_interaction(data, &s.air, joint, &s.limits, &budget) else { continue };
+        let Ok(p) = prepare_interaction(&bytes, &s.air, joint, &s.limits, &budget) else { continue };
         valid = true;
         check_rows(&p.rows, 2);
         let rows = if joint.raster_mode() == RasterMode::Rerasterized {
@@ -108,7 +110,7 @@ pub fn request(data: &[u8]) -> bool {
         }
     }
     let motion = api::PredictMotionRequest { scene: req.scene.clone(), agent_ids: req.agent_ids.clone(), max_modes: 0 };
-    if let Ok(p) = prepare_motion(&motion.encode_to_vec(), &s.air, &s.limits, 64, 8, &budget) {
+    if let Ok(p) = prepare_motion(&motion.encode_to_vec().into(), &s.air, &s.limits, 64, 8, &budget) {
         assert_eq!(p.chunks.iter().map(|c| c.n).sum::<usize>(), p.targets.len());
         for c in &p.chunks {
             check_rows(c, c.n);
@@ -143,6 +145,14 @@ pub fn tfrecord(data: &[u8]) -> usize {
     let limits = Limits::default();
     let mut decoded = 0;
     for r in recs {
+        // The scene decoder reads what prost reads, at both horizons, and
+        // the whole scene path through it never panics.
+        for horizon in [Horizon::Full, Horizon::History] {
+            if let Ok(want) = reference_decode(&r, horizon) {
+                assert_eq!(decode_scenario(&r, horizon).ok(), Some(want), "{horizon:?}");
+            }
+            let _ = Scene::from_womd_bytes_to(&r, horizon, &limits, "record");
+        }
         let Ok(scenario) = Scenario::decode(&r[..]) else { continue };
         decoded += 1;
         let direct = Scene::from_womd(&scenario, &limits, "record");

@@ -6,6 +6,7 @@
 //! server runs. Every refusal names the request field at fault.
 
 use prost::Message;
+use prost::bytes::Bytes;
 
 use crate::anchors::K;
 use crate::cancel::Cancel;
@@ -49,10 +50,11 @@ pub struct PreparedInteraction {
     pub bases: Vec<Raster>,
 }
 
-/// Counts (`scene::wire`) and decodes a request's bytes.
-fn decode<M: Message + Default>(bytes: &[u8], limits: &Limits) -> Result<M, PrepareError> {
+/// Counts (`scene::wire`) and decodes a request's bytes. Decoding from
+/// `Bytes` leaves a WOMD scenario inside as a slice of them, not a copy.
+fn decode<M: Message + Default>(bytes: &Bytes, limits: &Limits) -> Result<M, PrepareError> {
     crate::scene::wire::check_request(bytes, limits)?;
-    M::decode(bytes).map_err(|e| PrepareError::Decode(e.to_string()))
+    M::decode(bytes.clone()).map_err(|e| PrepareError::Decode(e.to_string()))
 }
 
 fn check_cancel(budget: &DrawBudget) -> Result<(), PrepareError> {
@@ -64,7 +66,7 @@ fn check_cancel(budget: &DrawBudget) -> Result<(), PrepareError> {
 /// and synchronous, so the fuzz targets (`fuzz/`) drive exactly what the
 /// server runs.
 pub fn prepare_interaction(
-    bytes: &[u8],
+    bytes: &Bytes,
     air: &AirSpec,
     joint: &JointSpec,
     limits: &Limits,
@@ -127,7 +129,7 @@ pub struct PreparedMotion {
 /// bytes): the scene, the agents to predict and their AIR rows in chunks of
 /// `chunk` images.
 pub fn prepare_motion(
-    bytes: &[u8],
+    bytes: &Bytes,
     air: &AirSpec,
     limits: &Limits,
     max_agents: usize,

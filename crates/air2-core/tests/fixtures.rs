@@ -78,7 +78,9 @@ fn committed_example_requests_match_the_generator() {
         options,
     };
     let womd = api::PredictInteractionRequest {
-        scene: Some(api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(scenario.encode_to_vec())) }),
+        scene: Some(api::SceneInput {
+            scene: Some(api::scene_input::Scene::WomdScenario(scenario.encode_to_vec().into())),
+        }),
         agent_ids: Vec::new(),
         options,
     };

@@ -327,7 +327,7 @@ fn womd_glitches_are_invalid_recorded_states_and_refused_only_in_a_target_histor
     // Through the bytes and the request's SceneInput, as the server reads it.
     let mut s = base.clone();
     s.tracks[3].states[5].width = Some(99.0);
-    let input = api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(s.encode_to_vec())) };
+    let input = api::SceneInput { scene: Some(api::scene_input::Scene::WomdScenario(s.encode_to_vec().into())) };
     let scene = Scene::from_input(Some(&input), &limits, "scene").unwrap();
     assert_eq!(scene.implausible_count(), 1);
     assert_eq!(scene.implausible[0].field, "scene.womd_scenario.tracks[3].states[5].width");
@@ -415,7 +415,7 @@ fn either_scene_form_converts_and_a_missing_scene_is_named() {
     let limits = Limits::default();
     let snap = api::SceneInput { scene: Some(Form::Snapshot(two_cars())) };
     assert_eq!(Scene::from_input(Some(&snap), &limits, "scene").unwrap().agents.len(), 2);
-    let womd = api::SceneInput { scene: Some(Form::WomdScenario(womd().encode_to_vec())) };
+    let womd = api::SceneInput { scene: Some(Form::WomdScenario(womd().encode_to_vec().into())) };
     let scene = Scene::from_input(Some(&womd), &limits, "scene").unwrap();
     assert_eq!(scene.objects_of_interest.len(), 2);
     let mut bad = two_cars();
@@ -423,9 +423,12 @@ fn either_scene_form_converts_and_a_missing_scene_is_named() {
     let err =
         Scene::from_input(Some(&api::SceneInput { scene: Some(Form::Snapshot(bad)) }), &limits, "scene").unwrap_err();
     assert_eq!(err.field(), "scene.snapshot.agents[0].history[10].x");
-    let err =
-        Scene::from_input(Some(&api::SceneInput { scene: Some(Form::WomdScenario(vec![0xff; 9])) }), &limits, "scene")
-            .unwrap_err();
+    let err = Scene::from_input(
+        Some(&api::SceneInput { scene: Some(Form::WomdScenario(vec![0xff; 9].into())) }),
+        &limits,
+        "scene",
+    )
+    .unwrap_err();
     assert_eq!(err.field(), "scene.womd_scenario");
     for empty in [None, Some(&api::SceneInput { scene: None })] {
         let err = Scene::from_input(empty, &limits, "scene").unwrap_err();

@@ -198,7 +198,7 @@ pub fn encode_request(s: &Scenario, agent_ids: &[i64], options: RequestOptions) 
             Scene::from_snapshot(&snapshot, &Limits::default(), "snapshot")?;
             api::scene_input::Scene::Snapshot(snapshot)
         }
-        SceneForm::Womd => api::scene_input::Scene::WomdScenario(s.encode_to_vec()),
+        SceneForm::Womd => api::scene_input::Scene::WomdScenario(s.encode_to_vec().into()),
     };
     let scene = Some(api::SceneInput { scene: Some(scene) });
     Ok(match options.method {

@@ -33,6 +33,7 @@
 //!   the service and the trainer pick agents to predict, apply that rule,
 //!   so serving and training treat the same record the same way.
 
+pub mod decode;
 pub mod snapshot;
 pub mod to_snapshot;
 pub mod validate;

@@ -9,6 +9,7 @@
 //! `Scene::implausible` (see the [`super`] module documentation); the request
 //! is refused for it only if the agent is one to be predicted.
 
+use super::decode::Horizon;
 use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
 use super::{
     Agent, AgentType, FeatureKind, HISTORY_STEPS, ImplausibleState, LaneType, Limits, MapFeature, RoadEdgeType,
@@ -34,7 +35,9 @@ impl Scene {
         match input.and_then(|i| i.scene.as_ref()) {
             Some(api::scene_input::Scene::Snapshot(s)) => Scene::from_snapshot(s, limits, &format!("{field}.snapshot")),
             Some(api::scene_input::Scene::WomdScenario(bytes)) => {
-                Scene::from_womd_bytes(bytes, limits, &format!("{field}.womd_scenario"))
+                // A request's future states are never read (rasters and
+                // features use the history), so they are not decoded.
+                Scene::from_womd_bytes_to(bytes, Horizon::History, limits, &format!("{field}.womd_scenario"))
             }
             None => Err(SceneError::invalid(field, "must be set: a snapshot or a serialized WOMD scenario")),
         }

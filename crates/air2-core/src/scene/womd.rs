@@ -15,8 +15,7 @@
 //! is refused; one in a future makes that step unscored and no training
 //! target.
 
-use prost::Message;
-
+use super::decode::{Horizon, decode_scenario};
 use super::validate::{StateFieldNames, check_agents, check_coordinate, check_count, check_feature_ids, check_state};
 use super::{
     Agent, AgentType, FeatureKind, ImplausibleState, LaneType, Limits, MapFeature, RoadEdgeType, RoadLineType, Scene,
@@ -35,11 +34,23 @@ const NAMES: StateFieldNames = StateFieldNames {
 };
 
 impl Scene {
-    /// Decodes and converts one serialized `Scenario` (a TFRecord payload).
+    /// Decodes and converts one serialized `Scenario` (a TFRecord payload),
+    /// every state of every track.
     pub fn from_womd_bytes(bytes: &[u8], limits: &Limits, field: &str) -> Result<Scene, SceneError> {
+        Scene::from_womd_bytes_to(bytes, Horizon::Full, limits, field)
+    }
+
+    /// [`Scene::from_womd_bytes`], decoding each track's states up to
+    /// `horizon` only (`scene::decode`): the server reads the history.
+    pub fn from_womd_bytes_to(
+        bytes: &[u8],
+        horizon: Horizon,
+        limits: &Limits,
+        field: &str,
+    ) -> Result<Scene, SceneError> {
         // Counted in its wire form first: decoding allocates per element.
         super::wire::check_scenario(bytes, limits, field)?;
-        let scenario = waymo::Scenario::decode(bytes)
+        let scenario = decode_scenario(bytes, horizon)
             .map_err(|e| SceneError::Decode { field: field.into(), reason: e.to_string() })?;
         Scene::from_womd(&scenario, limits, field)
     }
