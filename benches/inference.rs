@@ -23,6 +23,8 @@ use air2_core::scene::{Limits, Scene};
 use criterion::{Criterion, criterion_group, criterion_main};
 
 fn bench(c: &mut Criterion) {
+    // The server's allocator settings (air2_core::memory).
+    air2_core::memory::retain_freed_memory();
     let opts = SessionOptions { intra_threads: air2::service::Config::cores(), spinning: false };
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/intersections.tfrecord");
     let record = air2_core::tfrecord::RecordReader::open(fixture).unwrap().next().unwrap().unwrap();

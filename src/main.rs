@@ -156,6 +156,10 @@ struct LoadtestArgs {
     /// Modes asked for (num_modes / max_modes); 0 = the server's default.
     #[arg(long, default_value_t = 0)]
     num_modes: u32,
+    /// The two track ids every request names [default: each scenario's
+    /// objects_of_interest, else the first two of its tracks_to_predict].
+    #[arg(long, value_delimiter = ',', num_args = 2)]
+    agents: Vec<i64>,
     /// Per-request deadline in milliseconds; late requests are cancelled and
     /// counted as DEADLINE_EXCEEDED.
     #[arg(long)]
@@ -209,6 +213,9 @@ struct PredictArgs {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Before any thread starts: a request's buffers are reused, not faulted
+    // in again (air2_core::memory says why).
+    air2_core::memory::retain_freed_memory();
     let command =
         Cli::parse().command.unwrap_or(Command::Serve(ServeArgs { config: None, addr: None, metrics_addr: None }));
     match command {
@@ -261,7 +268,7 @@ fn health(args: HealthArgs) -> anyhow::Result<()> {
 }
 
 fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
-    use air2_loadtest::{Load, Method, RequestOptions, RunConfig, SceneForm, Stop, Workload};
+    use air2_loadtest::{Load, Method, PairChoice, RequestOptions, RunConfig, SceneForm, Stop, Workload};
     let load = match (args.concurrency, args.rate) {
         (_, Some(r)) => Load::Rate(r),
         (c, None) => Load::Concurrency(c.unwrap_or(1)),
@@ -284,6 +291,11 @@ fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
         },
         form: if args.womd { SceneForm::Womd } else { SceneForm::Snapshot },
         num_modes: args.num_modes,
+        pair: match args.agents[..] {
+            [] => PairChoice::Recorded,
+            [a, b] => PairChoice::Agents([a, b]),
+            _ => bail!("--agents: name exactly two track ids, A,B"),
+        },
     };
     let workload = Workload::from_tfrecord(&args.scenarios, options)?;
     for s in &workload.skipped {
@@ -291,7 +303,7 @@ fn loadtest(args: LoadtestArgs) -> anyhow::Result<()> {
     }
     if !workload.skipped.is_empty() {
         eprintln!(
-            "skipped {} of {} scenarios without a predictable objects_of_interest pair",
+            "skipped {} of {} scenarios without a predictable pair",
             workload.skipped.len(),
             workload.skipped.len() + workload.len()
         );
@@ -438,6 +450,7 @@ fn predict(args: PredictArgs) -> anyhow::Result<()> {
         method: Method::Interaction,
         form: if args.womd { SceneForm::Womd } else { SceneForm::Snapshot },
         num_modes: args.num_modes,
+        ..Default::default()
     };
     let body = air2_loadtest::encode_request(&scenario, &ids, options)
         .with_context(|| format!("--scenario {file}: record {index} cannot be sent"))?;

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use air2::inference::{AirSpec, Backend, InferenceError, JointSpec, OrtBackend, Outputs, Rows, load_backend};
 use air2::proto::air2::v1::prediction_service_client::PredictionServiceClient;
 use air2::runtime::SessionOptions;
-use air2::service::batcher::{BatchPolicy, Batcher};
+use air2::service::batcher::{BatchPolicy, Batcher, Sessions};
 use air2::service::grpc::State;
 use air2::service::pipeline::{Pipeline, PipelineLimits, Served};
 use air2::service::server::{DEFAULT_AIR, DEFAULT_AIR2};
@@ -68,11 +68,11 @@ async fn start(fail_on: usize, policy: BatchPolicy, max_concurrent: usize, max_q
     let flaky = Flaky { inner: air_backend, calls: air_calls.clone(), fail_on, failed_rows: failed_rows.clone() };
     let air = Served {
         spec: Arc::new(AirSpec::new(air_meta).unwrap()),
-        batcher: Batcher::spawn("air", vec![Box::new(flaky)], policy.clone()),
+        batcher: Batcher::spawn("air", Sessions::uniform(vec![Box::new(flaky)]), policy.clone()),
     };
     let joint = Served {
         spec: Arc::new(JointSpec::new(joint_meta).unwrap()),
-        batcher: Batcher::spawn("air2", vec![Box::new(joint_backend)], policy),
+        batcher: Batcher::spawn("air2", Sessions::uniform(vec![Box::new(joint_backend)]), policy),
     };
     let limits = PipelineLimits {
         scene: Limits::default(),
@@ -88,7 +88,7 @@ async fn start(fail_on: usize, policy: BatchPolicy, max_concurrent: usize, max_q
         max_drawn_pixels: air2_core::raster::DEFAULT_MAX_DRAWN_PIXELS,
     };
     let state = Arc::new(State::default());
-    assert!(state.pipeline.set(Arc::new(Pipeline::new(air, vec![joint], limits))).is_ok());
+    assert!(state.pipeline.set(Arc::new(Pipeline::new(air, vec![joint], limits, Arc::default()))).is_ok());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));

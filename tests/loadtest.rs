@@ -17,7 +17,8 @@ use air2::proto::air2::v1::{self as api, prediction_service_server as server};
 use air2_core::scene::{Limits, Scene, State, womd_to_snapshot};
 use air2_core::tfrecord::read_scenarios;
 use air2_loadtest::{
-    self as loadtest, Load, LoadTestError, Method, Report, RequestOptions, RunConfig, SceneForm, Stop, Workload,
+    self as loadtest, Load, LoadTestError, Method, PairChoice, Report, RequestOptions, RunConfig, SceneForm, Stop,
+    Workload,
 };
 use tonic::transport::Server;
 use tonic::transport::server::TcpIncoming;
@@ -126,7 +127,7 @@ fn serve(fake: Arc<Fake>) -> SocketAddr {
 }
 
 fn workload(form: SceneForm, method: Method) -> Workload {
-    Workload::from_tfrecord(FIXTURE, RequestOptions { method, form, num_modes: 6 }).unwrap()
+    Workload::from_tfrecord(FIXTURE, RequestOptions { method, form, num_modes: 6, ..Default::default() }).unwrap()
 }
 
 /// The pairs the fixture's scenarios should be replayed with.
@@ -435,12 +436,34 @@ fn scenarios_without_a_predictable_pair_are_skipped() {
     assert_eq!(w.skipped[0].index, 0);
     assert!(w.skipped[0].reason.contains("exactly 2 agents"), "{:?}", w.skipped);
 
+    // Without objects_of_interest (as WOMD's non-interactive scenes, and
+    // real-1), the first two tracks_to_predict are the pair.
     for s in &mut scenarios {
         s.objects_of_interest.clear();
     }
+    let w = Workload::from_scenarios(&scenarios, options).unwrap();
+    assert!(w.skipped.is_empty(), "{:?}", w.skipped);
+    let named = |w: &Workload, i: usize| {
+        let req = <api::PredictInteractionRequest as prost::Message>::decode(&w.requests()[i][..]).unwrap();
+        req.agent_ids
+    };
+    let s0 = &scenarios[0];
+    let want: Vec<i64> =
+        s0.tracks_to_predict[..2].iter().map(|r| i64::from(s0.tracks[r.track_index() as usize].id())).collect();
+    assert_eq!(named(&w, 0), want);
+    // --agents names the same two in every scenario; where they are not
+    // both there, the scenario is skipped with the reason.
+    let ids = [want[1], want[0]];
+    let w = Workload::from_scenarios(&scenarios, RequestOptions { pair: PairChoice::Agents(ids), ..options }).unwrap();
+    assert_eq!(named(&w, 0), ids.to_vec());
+    assert!(w.skipped.iter().all(|s| s.reason.contains("--agents")), "{:?}", w.skipped);
+
+    for s in &mut scenarios {
+        s.tracks_to_predict.clear();
+    }
     let err = Workload::from_scenarios(&scenarios, options).unwrap_err();
     assert!(matches!(err, LoadTestError::NoRequests { .. }), "{err}");
-    assert!(err.to_string().contains("objects_of_interest"), "{err}");
+    assert!(err.to_string().contains("tracks_to_predict"), "{err}");
 
     let err = Workload::from_tfrecord("/nonexistent.tfrecord", options).unwrap_err();
     assert!(err.to_string().contains("/nonexistent.tfrecord"), "{err}");

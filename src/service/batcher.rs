@@ -6,11 +6,22 @@
 //! The batcher waits for a free session first and only then forms a batch,
 //! so batches grow under load by themselves and an idle server adds no
 //! delay beyond `max_batch_delay`. With batching off a batch is one
-//! request's rows. Work whose client has gone (cancelled) or whose deadline
+//! request's rows.
+//!
+//! A model may have two kinds of sessions ([`Sessions`]): wide ones, whose
+//! intra-op threads span every core, and narrow ones of one thread. A call
+//! runs wide only while its request is the only one in the pipeline
+//! ([`Occupancy`]): alone, a request's two calls finish sooner on every
+//! core; with others in the pipeline, wide calls would fight over the same
+//! cores (each thread of one call waits for the slowest), while one-thread
+//! calls side by side, and next to other requests' rasters, keep every core
+//! busy (docs/benchmarks.md, "Threads per call"). Work whose client has gone (cancelled) or whose deadline
 //! has passed is dropped before it reaches ONNX Runtime. A failed or
 //! panicking call fails only its own batch.
 
 use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
@@ -44,6 +55,44 @@ pub struct BatchPolicy {
     pub max_batch_delay: Duration,
 }
 
+/// Requests in the pipeline: counted by the pipeline, read by every
+/// model's batcher to size each call.
+#[derive(Debug, Default)]
+pub struct Occupancy(AtomicUsize);
+
+impl Occupancy {
+    pub fn enter(&self) {
+        self.0.fetch_add(1, Ordering::Relaxed);
+    }
+
+    pub fn leave(&self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+
+    /// At most one request in the pipeline: the caller's own.
+    pub fn alone(&self) -> bool {
+        self.0.load(Ordering::Relaxed) <= 1
+    }
+}
+
+/// One model's sessions (see the module documentation).
+pub struct Sessions {
+    /// At least one; used while a request is alone, and always when there
+    /// are no narrow ones.
+    pub wide: Vec<Box<dyn Backend>>,
+    /// One intra-op thread each; used while other requests are in the
+    /// pipeline. Empty: every call is wide.
+    pub narrow: Vec<Box<dyn Backend>>,
+    pub occupancy: Arc<Occupancy>,
+}
+
+impl Sessions {
+    /// Sessions of one kind only (tests, and `models.adaptive_width = false`).
+    pub fn uniform(backends: Vec<Box<dyn Backend>>) -> Self {
+        Self { wide: backends, narrow: Vec::new(), occupancy: Arc::default() }
+    }
+}
+
 /// Submits rows of one model; cheap to clone.
 #[derive(Clone)]
 pub struct Batcher {
@@ -53,11 +102,12 @@ pub struct Batcher {
 impl Batcher {
     /// Starts the batcher task of one model over its sessions. `model` labels
     /// its metrics.
-    pub fn spawn(model: &'static str, backends: Vec<Box<dyn Backend>>, policy: BatchPolicy) -> Self {
+    pub fn spawn(model: &'static str, sessions: Sessions, policy: BatchPolicy) -> Self {
+        assert!(!sessions.wide.is_empty(), "a model has at least one wide session");
         // Unbounded because admission control (the request queue) already
         // bounds how many jobs can exist.
         let (tx, rx) = mpsc::unbounded_channel();
-        tokio::spawn(run(model, backends, policy, rx));
+        tokio::spawn(run(model, sessions, policy, rx));
         Self { tx }
     }
 
@@ -79,19 +129,30 @@ impl Batcher {
     }
 }
 
-async fn run(
-    model: &'static str,
-    backends: Vec<Box<dyn Backend>>,
-    policy: BatchPolicy,
-    mut rx: mpsc::UnboundedReceiver<Job>,
-) {
-    let (free_tx, mut free_rx) = mpsc::unbounded_channel::<Box<dyn Backend>>();
-    for b in backends {
-        let _ = free_tx.send(b);
+/// The free sessions of one kind.
+struct Pool {
+    tx: mpsc::UnboundedSender<Box<dyn Backend>>,
+    rx: mpsc::UnboundedReceiver<Box<dyn Backend>>,
+    width: &'static str,
+}
+
+impl Pool {
+    fn new(backends: Vec<Box<dyn Backend>>, width: &'static str) -> Self {
+        let (tx, rx) = mpsc::unbounded_channel();
+        for b in backends {
+            let _ = tx.send(b);
+        }
+        Self { tx, rx, width }
     }
+}
+
+async fn run(model: &'static str, sessions: Sessions, policy: BatchPolicy, mut rx: mpsc::UnboundedReceiver<Job>) {
+    let has_narrow = !sessions.narrow.is_empty();
+    let mut wide = Pool::new(sessions.wide, "wide");
+    let mut narrow = Pool::new(sessions.narrow, "narrow");
+    let occupancy = sessions.occupancy;
     let mut carry: Option<Job> = None;
     loop {
-        let Some(mut backend) = free_rx.recv().await else { return };
         // The first job of the batch: one left over from the last round, or
         // wait for one.
         let first = match carry.take() {
@@ -101,6 +162,11 @@ async fn run(
                 None => return,
             },
         };
+        // Then a session of the width the pipeline's occupancy asks for; the
+        // jobs that queue meanwhile join this batch below.
+        let pool = if has_narrow && !occupancy.alone() { &mut narrow } else { &mut wide };
+        let Some(mut backend) = pool.rx.recv().await else { return };
+        let (free_tx, width) = (pool.tx.clone(), pool.width);
         let mut jobs = vec![first];
         let mut n = jobs[0].rows.n;
         if policy.max_batch_size > 0 && policy.max_batch_delay.is_zero() {
@@ -155,12 +221,11 @@ async fn run(
         for j in &jobs {
             telemetry::observe_stage("batch_wait", j.enqueued.elapsed());
         }
-        let free_tx = free_tx.clone();
         tokio::task::spawn_blocking(move || {
             let mut jobs = jobs;
             let mut rows = if jobs.len() == 1 { None } else { Some(concat(&jobs)) };
             let batch = rows.as_ref().unwrap_or(&jobs[0].rows);
-            telemetry::observe_batch(model, batch.n);
+            telemetry::observe_batch(model, batch.n, width);
             let started = Instant::now();
             let result = std::panic::catch_unwind(AssertUnwindSafe(|| backend.run(batch)))
                 .unwrap_or_else(|_| Err(crate::inference::InferenceError::Run("ONNX Runtime call panicked".into())));
@@ -250,8 +315,11 @@ mod tests {
     fn batcher_with_work(max: usize, delay: Duration, work: Duration) -> (Batcher, Arc<Mutex<Vec<usize>>>) {
         let calls = Arc::new(Mutex::new(Vec::new()));
         let fake = Fake { calls: calls.clone(), delay: work };
-        let b =
-            Batcher::spawn("test", vec![Box::new(fake)], BatchPolicy { max_batch_size: max, max_batch_delay: delay });
+        let b = Batcher::spawn(
+            "test",
+            Sessions::uniform(vec![Box::new(fake)]),
+            BatchPolicy { max_batch_size: max, max_batch_delay: delay },
+        );
         (b, calls)
     }
 
@@ -315,6 +383,50 @@ mod tests {
         assert!(matches!(expired.await, Err(BatchError::DeadlineExceeded)));
         b.submit(rows(&[3.0, 3.0]), None).await.unwrap();
         assert_eq!(*calls.lock().unwrap(), [2, 2], "only the live jobs ran");
+    }
+
+    /// Records which session (by name) ran each call.
+    struct Named(&'static str, Arc<Mutex<Vec<&'static str>>>);
+
+    impl Backend for Named {
+        fn run(&mut self, rows: &Rows) -> Result<Outputs, InferenceError> {
+            self.1.lock().unwrap().push(self.0);
+            Ok(Outputs {
+                n: rows.n,
+                logits: vec![0.0; rows.n * K],
+                trajectories: vec![0.0; rows.n * K * 160],
+                joint_logits: vec![],
+            })
+        }
+    }
+
+    #[tokio::test]
+    async fn a_call_is_wide_while_its_request_is_alone_and_narrow_beside_others() {
+        let used = Arc::new(Mutex::new(Vec::new()));
+        let occupancy = Arc::new(Occupancy::default());
+        let sessions = Sessions {
+            wide: vec![Box::new(Named("wide", used.clone()))],
+            narrow: vec![Box::new(Named("narrow", used.clone())), Box::new(Named("narrow", used.clone()))],
+            occupancy: occupancy.clone(),
+        };
+        let b = Batcher::spawn("test", sessions, BatchPolicy { max_batch_size: 0, max_batch_delay: Duration::ZERO });
+        occupancy.enter();
+        b.submit(rows(&[1.0, 1.0]), None).await.unwrap();
+        occupancy.enter();
+        b.submit(rows(&[1.0, 1.0]), None).await.unwrap();
+        occupancy.leave();
+        b.submit(rows(&[1.0, 1.0]), None).await.unwrap();
+        assert_eq!(*used.lock().unwrap(), ["wide", "narrow", "wide"]);
+        // Without narrow sessions every call is wide.
+        let used = Arc::new(Mutex::new(Vec::new()));
+        let b = Batcher::spawn(
+            "test",
+            Sessions { occupancy: occupancy.clone(), ..Sessions::uniform(vec![Box::new(Named("wide", used.clone()))]) },
+            BatchPolicy { max_batch_size: 0, max_batch_delay: Duration::ZERO },
+        );
+        occupancy.enter();
+        b.submit(rows(&[1.0, 1.0]), None).await.unwrap();
+        assert_eq!(*used.lock().unwrap(), ["wide"]);
     }
 
     #[tokio::test]

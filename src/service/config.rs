@@ -219,12 +219,18 @@ pub struct ModelsConfig {
     pub sessions: usize,
     /// ONNX Runtime intra-op threads per session. 0 = cores / sessions.
     /// 0..=1024, and at most 4096 threads over all sessions of all models
-    /// (`intra_threads × sessions × (1 + AIR² members)`): each is an OS
+    /// (`(intra_threads × sessions + narrow sessions) × (1 + AIR² members)`): each is an OS
     /// thread made at start-up.
     pub intra_threads: usize,
     /// Let idle ONNX Runtime threads spin (lower latency on an idle
     /// machine, stolen cores on a busy one).
     pub spinning: bool,
+    /// Also open one single-thread session per core for each model, used
+    /// while other requests are in the pipeline (the `sessions` above serve
+    /// a request that is alone): calls side by side then share the cores
+    /// instead of fighting over them (docs/benchmarks.md, "Threads per
+    /// call"). false: every call uses the `sessions` above.
+    pub adaptive_width: bool,
     /// Inference calls per session at start-up, before health says SERVING
     /// (ONNX Runtime allocates and plans on its first calls). 0..=100.
     pub warmup_runs: usize,
@@ -232,7 +238,15 @@ pub struct ModelsConfig {
 
 impl Default for ModelsConfig {
     fn default() -> Self {
-        Self { air: None, air2: Vec::new(), sessions: 1, intra_threads: 0, spinning: false, warmup_runs: 2 }
+        Self {
+            air: None,
+            air2: Vec::new(),
+            sessions: 1,
+            intra_threads: 0,
+            spinning: false,
+            adaptive_width: true,
+            warmup_runs: 2,
+        }
     }
 }
 
@@ -491,7 +505,7 @@ impl Config {
         // 0 means cores / sessions, which is at most the cores, and is
         // checked by nothing here: this bounds only what was asked for.
         let models = 1 + m.air2.len().max(1);
-        let threads = m.intra_threads * m.sessions * models;
+        let threads = (m.intra_threads * m.sessions + self.narrow_sessions()) * models;
         if threads > MAX_TOTAL_INTRA_THREADS {
             return Err(ConfigError::Invalid {
                 key: "models.intra_threads",
@@ -543,6 +557,12 @@ impl Config {
     pub fn raster_workers(&self) -> usize {
         let n = if self.server.raster_workers == 0 { Self::cores() } else { self.server.raster_workers };
         n.clamp(1, MAX_RASTER_WORKERS)
+    }
+
+    /// Single-thread sessions per model (`models.adaptive_width`): one per
+    /// core, or none.
+    pub fn narrow_sessions(&self) -> usize {
+        if self.models.adaptive_width { Self::cores().min(MAX_INTRA_THREADS) } else { 0 }
     }
 
     /// Intra-op threads per ONNX Runtime session: `models.intra_threads`, or

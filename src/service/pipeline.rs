@@ -37,7 +37,7 @@ use air2_core::contract::{ModelKind, ModelMetadata, RasterMode};
 use air2_core::scene::{AgentType, Limits, Scene, SceneError};
 
 use super::admission::{QueueWait, Rule};
-use super::batcher::{BatchError, Batcher};
+use super::batcher::{BatchError, Batcher, Occupancy};
 use super::codec::Encoded;
 use super::telemetry;
 
@@ -143,16 +143,20 @@ pub struct Pipeline {
     running: Arc<Semaphore>,
     raster: Arc<Semaphore>,
     queue_wait: QueueWait,
+    /// The requests holding slots, as the batchers read them.
+    occupancy: Arc<Occupancy>,
 }
 
 /// Holds a request's place in the pipeline; released on drop.
 struct Slot {
     _admitted: tokio::sync::OwnedSemaphorePermit,
     _running: tokio::sync::OwnedSemaphorePermit,
+    occupancy: Arc<Occupancy>,
 }
 
 impl Drop for Slot {
     fn drop(&mut self) {
+        self.occupancy.leave();
         metrics::gauge!("air2_in_flight_requests").decrement(1.0);
     }
 }
@@ -174,7 +178,13 @@ impl Drop for Queued {
 }
 
 impl Pipeline {
-    pub fn new(air: Served<AirSpec>, joint: Vec<Served<JointSpec>>, limits: PipelineLimits) -> Self {
+    /// `occupancy` is the one the models' batchers were given (`Sessions`).
+    pub fn new(
+        air: Served<AirSpec>,
+        joint: Vec<Served<JointSpec>>,
+        limits: PipelineLimits,
+        occupancy: Arc<Occupancy>,
+    ) -> Self {
         assert!(!joint.is_empty(), "the server loads at least one AIR² model");
         Self {
             admitted: Arc::new(Semaphore::new(limits.max_concurrent + limits.max_queued)),
@@ -192,6 +202,7 @@ impl Pipeline {
             air,
             joint,
             limits,
+            occupancy,
         }
     }
 
@@ -221,7 +232,8 @@ impl Pipeline {
             .map_err(|_| PipelineError::Internal("pipeline closed".into()))?;
         telemetry::observe_stage("admission", started.elapsed());
         metrics::gauge!("air2_in_flight_requests").increment(1.0);
-        Ok(Arc::new(Slot { _admitted: admitted, _running: running }))
+        self.occupancy.enter();
+        Ok(Arc::new(Slot { _admitted: admitted, _running: running, occupancy: self.occupancy.clone() }))
     }
 
     /// Runs `f` on the blocking pool, at most `raster_workers` at once. The
@@ -271,7 +283,7 @@ impl Pipeline {
         let rerasterized = joint.raster_mode() == RasterMode::Rerasterized;
         let budget = self.budget(&cancel);
         let prepared = self
-            .blocking("raster", &slot, &cancel, move || {
+            .blocking("prepare", &slot, &cancel, move || {
                 Ok(prepare_interaction(req.bytes(), &air, &joint, &scene_limits, &budget)?)
             })
             .await?;
@@ -282,7 +294,7 @@ impl Pipeline {
             let out = self.air.batcher.submit(rows, deadline).await?;
             let (air, joint, scene) = (self.air.spec.clone(), self.joint[0].spec.clone(), scene.clone());
             let budget = self.budget(&cancel);
-            self.blocking("raster", &slot, &cancel, move || {
+            self.blocking("rerasterize", &slot, &cancel, move || {
                 Ok(rerasterize(&air, &joint, &scene, pair, &bases, &out, &budget)?)
             })
             .await?
@@ -330,7 +342,7 @@ impl Pipeline {
         let chunk = self.limits.motion_chunk.max(1);
         let budget = self.budget(&cancel);
         let prepared = self
-            .blocking("raster", &slot, &cancel, move || {
+            .blocking("prepare", &slot, &cancel, move || {
                 Ok(prepare_motion(req.bytes(), &air, &scene_limits, max_agents, chunk, &budget)?)
             })
             .await?;

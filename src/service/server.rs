@@ -21,7 +21,7 @@ use crate::inference::{AirSpec, Backend, InferenceError, JointSpec, Rows, load_b
 use crate::runtime::SessionOptions;
 use air2_core::contract::ModelKind;
 
-use super::batcher::{BatchPolicy, Batcher};
+use super::batcher::{BatchPolicy, Batcher, Occupancy, Sessions};
 use super::config::Config;
 use super::conn::{self, ConnLimits};
 use super::front::{FrontLayer, FrontLimits};
@@ -118,24 +118,30 @@ fn warm_up(backend: &mut dyn Backend, height: usize, width: usize, joint: bool) 
     backend.run(&rows).map(|_| ())
 }
 
-type Sessions = Vec<Box<dyn Backend>>;
-
+/// Opens one model's sessions: `models.sessions` wide ones, and with
+/// `models.adaptive_width` one narrow (single-thread) session per core
+/// (`service::batcher` says when each is used).
 fn open(
     source: &ModelSource,
     kind: ModelKind,
     cfg: &Config,
+    occupancy: &Arc<Occupancy>,
 ) -> Result<(air2_core::contract::ModelMetadata, Sessions), ServeError> {
     let err = |error| ServeError::Model { source_name: source.name.clone(), error };
-    let opts = SessionOptions { intra_threads: cfg.intra_threads(), spinning: cfg.models.spinning };
+    let wide = SessionOptions { intra_threads: cfg.intra_threads(), spinning: cfg.models.spinning };
+    let narrow = SessionOptions { intra_threads: 1, ..wide };
+    let narrow_count = cfg.narrow_sessions();
     let mut metadata = None;
-    let mut sessions: Sessions = Vec::new();
-    for _ in 0..cfg.models.sessions {
-        let (m, mut b) = load_backend(&source.bytes, kind, &opts).map_err(err)?;
+    let mut sessions = Sessions { wide: Vec::new(), narrow: Vec::new(), occupancy: occupancy.clone() };
+    for i in 0..cfg.models.sessions + narrow_count {
+        let opts = if i < cfg.models.sessions { &wide } else { &narrow };
+        let (m, mut b) = load_backend(&source.bytes, kind, opts).map_err(err)?;
         for _ in 0..cfg.models.warmup_runs {
             warm_up(&mut b, m.raster.height as usize, m.raster.width as usize, kind == ModelKind::Air2).map_err(err)?;
         }
         metadata = Some(m);
-        sessions.push(Box::new(b));
+        let pool = if i < cfg.models.sessions { &mut sessions.wide } else { &mut sessions.narrow };
+        pool.push(Box::new(b));
     }
     Ok((metadata.expect("at least one session"), sessions))
 }
@@ -143,7 +149,8 @@ fn open(
 /// Loads, checks and warms up every model (blocking), then starts their
 /// batchers (needs the tokio runtime).
 pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, ServeError> {
-    let (air_meta, air_sessions) = open(&sources.air, ModelKind::Air, cfg)?;
+    let occupancy = Arc::new(Occupancy::default());
+    let (air_meta, air_sessions) = open(&sources.air, ModelKind::Air, cfg, &occupancy)?;
     let air_spec =
         AirSpec::new(air_meta).map_err(|error| ServeError::Model { source_name: sources.air.name.clone(), error })?;
     let policy = if cfg.batching.enabled {
@@ -157,7 +164,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
     let mut joint: Vec<Served<JointSpec>> = Vec::new();
     for source in &sources.air2 {
         let err = |error| ServeError::Model { source_name: source.name.clone(), error };
-        let (meta, sessions) = open(source, ModelKind::Air2, cfg)?;
+        let (meta, sessions) = open(source, ModelKind::Air2, cfg, &occupancy)?;
         let spec = JointSpec::new(meta).map_err(err)?;
         spec.check_air(Some(&air_spec), Some(&air2_core::contract::sha256_hex(&sources.air.bytes))).map_err(err)?;
         if let Some(first) = joint.first() {
@@ -183,7 +190,7 @@ pub fn load_pipeline(cfg: &Config, sources: &ModelSources) -> Result<Pipeline, S
         max_motion_agents: cfg.server.max_motion_agents,
         max_drawn_pixels: cfg.limits.max_drawn_pixels,
     };
-    let pipeline = Pipeline::new(air, joint, limits);
+    let pipeline = Pipeline::new(air, joint, limits, occupancy);
     for m in pipeline.models() {
         let role = if m.kind == ModelKind::Air { "marginal" } else { "joint" };
         let mode = m

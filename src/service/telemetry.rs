@@ -7,10 +7,13 @@
 //! - `air2_request_duration_seconds{method}`: end to end, from the call's
 //!   headers (`service::front`);
 //! - `air2_stage_duration_seconds{stage}`: `admission` (waiting for a
-//!   pipeline slot), `raster` (decode, validate, rasterize), `batch_wait`
+//!   pipeline slot), `prepare` (decode, validate, the base images),
+//!   `rerasterize` (the partner's predicted future drawn on), `batch_wait`
 //!   (waiting to be batched), `inference` (one ONNX Runtime call),
 //!   `postprocess` (decoding to the response);
 //! - `air2_batch_size{model}`: images per ONNX Runtime call;
+//!   `air2_inference_calls_total{model, width}`: calls on every core
+//!   (`wide`) or on one thread (`narrow`, other requests in the pipeline);
 //! - `air2_in_flight_requests`, `air2_queued_requests`: gauges;
 //! - `air2_model_info{role, name, version, kind, raster_mode}`: 1 per model;
 //! - `air2_open_connections`, `air2_connection_limit`: gauges;
@@ -85,9 +88,13 @@ fn describe() {
     metrics::describe_histogram!(
         "air2_stage_duration_seconds",
         metrics::Unit::Seconds,
-        "Time per pipeline stage: admission, raster, batch_wait, inference, postprocess"
+        "Time per pipeline stage: admission, prepare, rerasterize, batch_wait, inference, postprocess"
     );
     metrics::describe_histogram!("air2_batch_size", "Images per ONNX Runtime call");
+    metrics::describe_counter!(
+        "air2_inference_calls_total",
+        "ONNX Runtime calls by model and width (wide: every core; narrow: one thread, with other requests in the pipeline)"
+    );
     metrics::describe_gauge!("air2_in_flight_requests", "Requests in the pipeline");
     metrics::describe_gauge!("air2_queued_requests", "Requests admitted and waiting for a pipeline slot");
     metrics::describe_gauge!("air2_model_info", "Loaded models (value 1)");
@@ -97,8 +104,11 @@ pub fn observe_stage(stage: &'static str, d: Duration) {
     metrics::histogram!("air2_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
 }
 
-pub fn observe_batch(model: &'static str, n: usize) {
+/// One inference call: its images, and whether it ran on every core
+/// (`wide`) or on one (`narrow`, see `service::batcher`).
+pub fn observe_batch(model: &'static str, n: usize, width: &'static str) {
     metrics::histogram!("air2_batch_size", "model" => model).record(n as f64);
+    metrics::counter!("air2_inference_calls_total", "model" => model, "width" => width).increment(1);
 }
 
 pub fn observe_request(method: &'static str, code: tonic::Code, d: Duration) {

@@ -94,6 +94,8 @@ fn map_points(s: &waymo::Scenario) -> usize {
 }
 
 fn bench(c: &mut Criterion) {
+    // As the server does (air2_core::memory), so these are its numbers.
+    air2_core::memory::retain_freed_memory();
     let air = AirSpec::new(ModelMetadata::from_onnx(SHIPPED_AIR).unwrap()).unwrap();
     let joint = JointSpec::new(ModelMetadata::from_onnx(SHIPPED_AIR2).unwrap()).unwrap();
     let limits = Limits::default();

@@ -21,6 +21,7 @@ pub mod frame;
 #[cfg(feature = "fuzzing")]
 pub mod fuzz_checks;
 pub mod geometry;
+pub mod memory;
 pub mod prepare;
 pub mod proto;
 pub mod raster;

@@ -764,6 +764,16 @@ fn add_box(pb: &mut PathBuilder, view: &View, s: &State, k: f32) {
     pb.close();
 }
 
+/// `y.floor() as i32` without the libm call (x86-64's baseline has no
+/// rounding instruction, and this runs for every pixel of every line):
+/// truncation, then one down for negative non-integers. Saturates as the
+/// cast does; NaN gives 0 as the cast does.
+#[inline(always)]
+fn floor_i32(y: f32) -> i32 {
+    let t = y as i32;
+    if (t as f32) > y { t.saturating_sub(1) } else { t }
+}
+
 /// Whether a segment's bounds touch the image (grown by `pad`).
 #[inline]
 fn segment_may_show(a: (f32, f32), b: (f32, f32), w: u32, h: u32, pad: f32) -> bool {
@@ -788,16 +798,21 @@ struct LinePainter<'a, 'm, 'c> {
 }
 
 impl LinePainter<'_, '_, '_> {
-    #[inline]
+    #[inline(always)]
     fn plot(&mut self, x: i32, y: i32, coverage: f32) {
         if x < 0 || y < 0 || x >= self.width || y >= self.height || coverage <= 0.0 {
             return;
         }
         let i = 4 * (y * self.width + x) as usize;
         let a = coverage.min(1.0);
-        for c in 0..3 {
-            let d = f32::from(self.data[i + c]);
-            self.data[i + c] = (d + (f32::from(self.colour[c]) - d) * a + 0.5) as u8;
+        let Some(px) = self.data.get_mut(i..i + 3) else { return };
+        // One expression per channel over fixed-size arrays: LLVM packs
+        // the three into one vector operation. Same f32 operations in the
+        // same order as a channel at a time, so the same bytes.
+        let d = [f32::from(px[0]), f32::from(px[1]), f32::from(px[2])];
+        let c = [f32::from(self.colour[0]), f32::from(self.colour[1]), f32::from(self.colour[2])];
+        for k in 0..3 {
+            px[k] = (d[k] + (c[k] - d[k]) * a + 0.5) as u8;
         }
     }
 
@@ -845,11 +860,13 @@ impl LinePainter<'_, '_, '_> {
         }
         for x in lo..=hi {
             let y = y0 + gradient * (x as f32 - x0);
-            let yf = y.floor();
-            let (yi, f) = (yf as i32, y - yf);
+            let yi = floor_i32(y);
             if yi < -1 || yi >= minor {
                 continue;
             }
+            // yi is in [-1, minor): exactly representable, so this is
+            // y - floor(y).
+            let f = y - yi as f32;
             if steep {
                 self.plot(yi, x, 1.0 - f);
                 self.plot(yi + 1, x, f);

@@ -5,7 +5,7 @@
 //! The pieces, in the order a run uses them:
 //!
 //! - [`Workload::from_tfrecord`] / [`Workload::from_scenarios`] turn each
-//!   scenario's `objects_of_interest` pair into one request, sent as the
+//!   scenario's pair ([`PairChoice`]: its own, or `--agents`) into one request, sent as the
 //!   native snapshot ([`SceneForm::Snapshot`], converted by
 //!   [`air2_core::scene::womd_to_snapshot`]) or as the serialized `Scenario`
 //!   ([`SceneForm::Womd`]). Requests are encoded once, here, before the clock
@@ -109,6 +109,21 @@ pub struct RequestOptions {
     /// `options.num_modes` (interaction) or `max_modes` (motion); 0 is the
     /// server's default.
     pub num_modes: u32,
+    /// The agents each request names.
+    pub pair: PairChoice,
+}
+
+/// Which two agents of each scenario a request names.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PairChoice {
+    /// The scenario's own: its `objects_of_interest`, or where it names
+    /// none (WOMD's non-interactive scenes, like real-1), the first two of
+    /// its `tracks_to_predict` (`Scene::interacting_pair`, as `air2
+    /// predict` and the trainer's `eval` pick them).
+    #[default]
+    Recorded,
+    /// These two track ids (`--agents A,B`), in every scenario.
+    Agents([i64; 2]),
 }
 
 /// A scenario no request was made of, and why.
@@ -135,8 +150,8 @@ impl Workload {
         Workload::from_scenarios(&read_scenarios(path)?, options)
     }
 
-    /// Builds one request per scenario whose `objects_of_interest` are a
-    /// predictable pair (two distinct vehicles, pedestrians or cyclists valid
+    /// Builds one request per scenario whose pair ([`RequestOptions::pair`])
+    /// is predictable (two distinct vehicles, pedestrians or cyclists valid
     /// now, in a scene the server's default limits accept); the others are
     /// listed in [`Workload::skipped`]. Fails when no request is left.
     pub fn from_scenarios(scenarios: &[Scenario], options: RequestOptions) -> Result<Workload, LoadTestError> {
@@ -178,7 +193,11 @@ impl Workload {
 /// One scenario's request, encoded; `Err` says why it has none.
 fn request_of(s: &Scenario, options: RequestOptions) -> Result<Bytes, String> {
     let scene = Scene::from_womd(s, &Limits::default(), "scenario").map_err(|e| e.to_string())?;
-    let pair = scene.resolve_pair(&scene.objects_of_interest, "objects_of_interest").map_err(|e| e.to_string())?;
+    let pair = match options.pair {
+        PairChoice::Recorded => scene.interacting_pair(),
+        PairChoice::Agents(ids) => scene.resolve_pair(&ids, "--agents"),
+    }
+    .map_err(|e| e.to_string())?;
     let agent_ids = pair.iter().map(|&i| scene.agents[i].id).collect::<Vec<_>>();
     encode_request(s, &agent_ids, options).map_err(|e| e.to_string())
 }
@@ -296,7 +315,7 @@ pub enum LoadTestError {
     #[error(transparent)]
     Read(#[from] TfRecordError),
     #[error(
-        "none of the {read} scenarios has a predictable objects_of_interest pair{}",
+        "none of the {read} scenarios has a predictable pair (objects_of_interest, tracks_to_predict or --agents){}",
         first_reason.as_ref().map(|r| format!(" (first: {r})")).unwrap_or_default()
     )]
     NoRequests { read: usize, first_reason: Option<String> },
