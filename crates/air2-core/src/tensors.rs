@@ -251,6 +251,34 @@ fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
     type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
 }
 
+/// `f(0), …, f(n - 1)`, with `split` the second half computed on a second
+/// thread: a pair's two base images take the time of one where a core is
+/// free (a request alone on the server), and cost one short-lived thread
+/// where none is. Not for overlays: at 0.1 ms an image the thread costs more
+/// than it saves (benches/prepare.rs). The images are independent (each
+/// has its own drawing budget).
+fn on_two_threads<T: Send, E: Send>(
+    n: usize,
+    split: bool,
+    f: impl Fn(usize) -> Result<T, E> + Sync,
+) -> Result<Vec<T>, E> {
+    let run = |range: std::ops::Range<usize>| range.map(&f).collect::<Result<Vec<T>, E>>();
+    if n < 2 || !split {
+        return run(0..n);
+    }
+    let half = n / 2;
+    std::thread::scope(|s| {
+        let helper = std::thread::Builder::new().spawn_scoped(s, || run(half..n));
+        let mut out = run(0..half)?;
+        match helper {
+            Ok(h) => out.extend(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))?),
+            // No thread to be had: do it here.
+            Err(_) => out.extend(run(half..n)?),
+        }
+        Ok(out)
+    })
+}
+
 /// The rasterizer of a model's contract, once its kind is the expected one.
 fn rasterizer_for(metadata: &ModelMetadata, expected: ModelKind) -> Result<Rasterizer, InferenceError> {
     if metadata.kind != expected {
@@ -290,15 +318,15 @@ impl AirSpec {
     ) -> Result<(Rows, Vec<Raster>), InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
-        rows.image = vec![0f32; agents.len() * rows.chw];
-        let mut images = Vec::with_capacity(agents.len());
-        for (k, &a) in agents.iter().enumerate() {
-            let t = one_hot(scene, a)?;
-            let img = self.rasterizer.render_within(scene, a, None, budget)?;
-            img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
-            images.push(img);
+        for &a in agents {
+            rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
-            rows.agent_type.extend_from_slice(&t);
+        }
+        let images =
+            on_two_threads(agents.len(), true, |k| self.rasterizer.render_within(scene, agents[k], None, budget))?;
+        rows.image = vec![0f32; agents.len() * rows.chw];
+        for (img, out) in images.iter().zip(rows.image.chunks_exact_mut(rows.chw)) {
+            img.write_chw(out);
         }
         rows.n = agents.len();
         Ok((rows, images))
@@ -408,16 +436,19 @@ impl JointSpec {
     ) -> Result<Rows, InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
+        let images = on_two_threads(2, rerasterized.is_none(), |k| {
+            let (a, b) = (pair[k], pair[1 - k]);
+            match rerasterized {
+                Some((bases, futures)) => self.rasterizer.overlay_within(&bases[k], scene, a, futures[1 - k], budget),
+                None => self.rasterizer.render_within(scene, a, Some(b), budget),
+            }
+        })?;
         rows.image = vec![0f32; 2 * rows.chw];
+        for (img, out) in images.iter().zip(rows.image.chunks_exact_mut(rows.chw)) {
+            img.write_chw(out);
+        }
         for k in 0..2 {
             let (a, b) = (pair[k], pair[1 - k]);
-            let img = match rerasterized {
-                Some((bases, futures)) => {
-                    self.rasterizer.overlay_within(&bases[k], scene, a, futures[1 - k], budget)?
-                }
-                None => self.rasterizer.render_within(scene, a, Some(b), budget)?,
-            };
-            img.write_chw(&mut rows.image[k * rows.chw..(k + 1) * rows.chw]);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
             rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
             rows.partner_type.extend_from_slice(&one_hot(scene, b)?);

@@ -381,3 +381,38 @@ fn the_first_signal_listed_for_a_lane_colours_it() {
     assert_eq!(img.rgb(200, 187), palette.signal_go, "lane 12");
     assert_eq!(img.rgb(200, 212), palette.lane_surface_street, "lane 14 has no signal");
 }
+
+/// The exact bytes of fixture rasters (base, green and re-rasterized, two
+/// scenes). The shipped models were trained on these pixels: a change to the
+/// rasterizer that moves any of them is a train/serve skew until the models
+/// are retrained, so it must be deliberate (then update the digests).
+#[test]
+fn fixture_rasters_are_byte_identical_to_the_ones_the_models_were_trained_on() {
+    use air2_core::fixture::{FixtureSpec, scenario};
+    use sha2::{Digest, Sha256};
+    let r = rasterizer();
+    let mut digests = Vec::new();
+    for spec in [FixtureSpec::small(1), FixtureSpec::womd_sized(2)] {
+        let s = Scene::from_womd(&scenario(&spec), &air2_core::scene::Limits::default(), "s").unwrap();
+        let pair = s.interacting_pair().unwrap();
+        let base = r.render(&s, pair[0], None).unwrap();
+        let green = r.render(&s, pair[0], Some(pair[1])).unwrap();
+        let future = s.current_state(pair[1]).constant_velocity_future();
+        let overlay = r.overlay(&base, &s, pair[0], &future).unwrap();
+        for img in [&base, &green, &overlay] {
+            let mut bytes = vec![0u8; 3 * (img.width() * img.height()) as usize];
+            img.write_chw_u8(&mut bytes);
+            digests.push(format!("{:x}", Sha256::digest(&bytes))[..16].to_string());
+        }
+    }
+    eprintln!("{digests:?}");
+    assert_eq!(digests, RASTER_DIGESTS);
+}
+const RASTER_DIGESTS: [&str; 6] = [
+    "e1566cca17e09ac0",
+    "dc7555df9b3ba147",
+    "40bd612670a4867c",
+    "62349e733e0b7fee",
+    "30c24fe1863469d8",
+    "b4fc47f257d036e1",
+];
