@@ -8,8 +8,10 @@
 //!     calls "raster").
 //! (b) `map_outside_view/{1x,10x,100x}`: one fixture intersection (80 agents)
 //!     with 10x and 100x its map points added as copies of its map shifted
-//!     far outside the view. The cost of a request should follow what is in
-//!     the 224x448 view, not the whole map (issue 19: < 10% growth 1x→100x).
+//!     far outside the view, from the request's bytes (`bytes/*`) and, for
+//!     the same scene decoded, the two base images alone (`draw/*`). What is
+//!     drawn must cost the same whatever lies outside the view; reading the
+//!     bytes is linear in them.
 //!
 //! cargo bench -p air2-core --bench prepare
 
@@ -20,6 +22,7 @@ use air2_core::prepare::{prepare_interaction, rerasterize};
 use air2_core::proto::air2::v1 as api;
 use air2_core::proto::waymo;
 use air2_core::raster::DrawBudget;
+use air2_core::scene::decode::Horizon;
 use air2_core::scene::{FUTURE_STEPS, Limits, Scene};
 use air2_core::tensors::{AirSpec, JointSpec, Outputs};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
@@ -117,6 +120,10 @@ fn bench(c: &mut Criterion) {
         let p = prepare_interaction(&bytes, &air, &joint, &limits, &budget).unwrap();
         let mut g = c.benchmark_group("real-1");
         g.bench_function("decode+validate", |b| b.iter(|| Scene::from_womd_bytes(black_box(&rec), &limits, "s")));
+        // What a request's scenario costs: the history only (scene::decode).
+        g.bench_function("decode+validate_history", |b| {
+            b.iter(|| Scene::from_womd_bytes_to(black_box(&rec), Horizon::History, &limits, "s"))
+        });
         g.bench_function("base_image", |b| {
             b.iter(|| air.rasterizer().render_within(black_box(&scene), pair[0], None, &budget).unwrap())
         });
@@ -140,8 +147,15 @@ fn bench(c: &mut Criterion) {
         let s = with_far_map(&base, factor - 1);
         let bytes = request(&s);
         eprintln!("map_outside_view/{factor}x: {} map points, {} request bytes", map_points(&s), bytes.len());
-        g.bench_with_input(BenchmarkId::from_parameter(format!("{factor}x")), &bytes, |b, bytes| {
+        g.bench_with_input(BenchmarkId::new("bytes", format!("{factor}x")), &bytes, |b, bytes| {
             b.iter(|| whole(black_box(bytes)))
+        });
+        // The same scene decoded: the two base images alone, to tell what
+        // grows with the map (reading its bytes) from what must not (drawing).
+        let scene = Scene::from_womd(&s, &limits, "s").unwrap();
+        let pair = scene.interacting_pair().unwrap();
+        g.bench_with_input(BenchmarkId::new("draw", format!("{factor}x")), &scene, |b, scene| {
+            b.iter(|| air.rows_within(black_box(scene), &pair, &budget).unwrap())
         });
     }
     g.finish();
