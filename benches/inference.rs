@@ -5,6 +5,8 @@
 //! "Service benchmarks").
 //! - `ort/air_2_images`, `ort/air2_2_images`: one `Backend::run` of each
 //!   model on the request's two rows (re-rasterized mode makes both calls);
+//! - `ort/air_2_images_1_thread`, `ort/air2_2_images_1_thread`: the same on
+//!   one intra-op thread (the narrow sessions of `models.adaptive_width`);
 //! - `ort/air2_batch_{4,8,16}`: the AIR² call on 2, 4, 8 pairs at once, for
 //!   the per-image cost of batching;
 //! - `library/joint_predict`: `JointModel::predict` (rasters, both calls,
@@ -43,6 +45,12 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("ort");
     g.bench_function("air_2_images", |b| b.iter(|| air.run(&air_rows).unwrap()));
     g.bench_function("air2_2_images", |b| b.iter(|| joint.run(&joint_rows).unwrap()));
+    // The narrow sessions of `models.adaptive_width`: one intra-op thread.
+    let one = SessionOptions { intra_threads: 1, spinning: false };
+    let (_, mut air_1) = load_backend(DEFAULT_AIR, air2_core::contract::ModelKind::Air, &one).unwrap();
+    let (_, mut joint_1) = load_backend(DEFAULT_AIR2, air2_core::contract::ModelKind::Air2, &one).unwrap();
+    g.bench_function("air_2_images_1_thread", |b| b.iter(|| air_1.run(&air_rows).unwrap()));
+    g.bench_function("air2_2_images_1_thread", |b| b.iter(|| joint_1.run(&joint_rows).unwrap()));
     for pairs in [2usize, 4, 8] {
         let mut rows = Rows::new(joint_rows.height, joint_rows.width);
         for _ in 0..pairs {
