@@ -31,7 +31,7 @@ MPORT=${MPORT:-9171}
 
 # --- 1. the floor ---
 # criterion prints "time:   [low unit median unit high unit]" per benchmark.
-floor=$(cargo bench --locked -q --bench inference -- 'ort/air_2_images|ort/air2_2_images' 2>/dev/null |
+floor=$(cargo bench --locked -q --bench inference -- '^ort/air_2_images$|^ort/air2_2_images$' 2>/dev/null |
     python3 -c '
 import re, sys
 scale = {"ns": 1e-6, "µs": 1e-3, "us": 1e-3, "ms": 1.0, "s": 1e3}
