@@ -510,9 +510,11 @@ impl Config {
             return Err(ConfigError::Invalid {
                 key: "models.intra_threads",
                 reason: format!(
-                    "{} threads × {} sessions × {models} models = {threads} ONNX Runtime threads, more than \
-                     {MAX_TOTAL_INTRA_THREADS}",
-                    m.intra_threads, m.sessions
+                    "({} threads × {} sessions + {} single-thread sessions of models.adaptive_width) × {models} \
+                     models = {threads} ONNX Runtime threads, more than {MAX_TOTAL_INTRA_THREADS}",
+                    m.intra_threads,
+                    m.sessions,
+                    self.narrow_sessions()
                 ),
             });
         }
@@ -687,6 +689,8 @@ mod tests {
             (&[("MODELS__SESSIONS", "0")], "models.sessions"),
             (&[("MODELS__SESSIONS", "65")], "models.sessions"),
             (&[("MODELS__SESSIONS", "64"), ("MODELS__INTRA_THREADS", "33")], "models.intra_threads"),
+            // 4096 wide threads plus at least one single-thread session per model.
+            (&[("MODELS__SESSIONS", "64"), ("MODELS__INTRA_THREADS", "32")], "models.intra_threads"),
             (&[("MODELS__WARMUP_RUNS", "101")], "models.warmup_runs"),
             (&[("BATCHING__MAX_BATCH_SIZE", "1")], "batching.max_batch_size"),
             (&[("BATCHING__MAX_BATCH_SIZE", "1025")], "batching.max_batch_size"),
@@ -831,7 +835,8 @@ mod tests {
             &[("MODELS__SESSIONS", "1"), ("MODELS__INTRA_THREADS", "1024")],
             &[("MODELS__SESSIONS", "64"), ("MODELS__INTRA_THREADS", "0")],
             // 32 threads × 64 sessions × 2 models = 4096 threads.
-            &[("MODELS__SESSIONS", "64"), ("MODELS__INTRA_THREADS", "32")],
+            // Exactly 4096 threads; adaptive width would add one per core.
+            &[("MODELS__SESSIONS", "64"), ("MODELS__INTRA_THREADS", "32"), ("MODELS__ADAPTIVE_WIDTH", "false")],
             &[("MODELS__WARMUP_RUNS", "0")],
             &[("MODELS__WARMUP_RUNS", "100")],
             &[("BATCHING__MAX_BATCH_SIZE", "2")],
