@@ -146,29 +146,16 @@ fn map_feature_field(f: &mut waymo::MapFeature, buf: &mut &[u8], ctx: DecodeCont
         }};
     }
     match tag {
+        // A lane's type is field 2 and its polyline 8; a road line's and a
+        // road edge's, 1 and 2.
         3 => variant!(Lane, |l: &mut waymo::LaneCenter, buf: &mut &[u8], ctx| {
-            let (tag, wire_type) = decode_key(buf)?;
-            match tag {
-                2 => encoding::int32::merge(wire_type, l.r#type.get_or_insert(0), buf, ctx),
-                8 => map_point(wire_type, &mut l.polyline, buf, ctx),
-                _ => skip_field(wire_type, tag, buf, ctx),
-            }
+            typed_polyline((2, &mut l.r#type), (8, &mut l.polyline), buf, ctx)
         }),
         4 => variant!(RoadLine, |l: &mut waymo::RoadLine, buf: &mut &[u8], ctx| {
-            let (tag, wire_type) = decode_key(buf)?;
-            match tag {
-                1 => encoding::int32::merge(wire_type, l.r#type.get_or_insert(0), buf, ctx),
-                2 => map_point(wire_type, &mut l.polyline, buf, ctx),
-                _ => skip_field(wire_type, tag, buf, ctx),
-            }
+            typed_polyline((1, &mut l.r#type), (2, &mut l.polyline), buf, ctx)
         }),
         5 => variant!(RoadEdge, |l: &mut waymo::RoadEdge, buf: &mut &[u8], ctx| {
-            let (tag, wire_type) = decode_key(buf)?;
-            match tag {
-                1 => encoding::int32::merge(wire_type, l.r#type.get_or_insert(0), buf, ctx),
-                2 => map_point(wire_type, &mut l.polyline, buf, ctx),
-                _ => skip_field(wire_type, tag, buf, ctx),
-            }
+            typed_polyline((1, &mut l.r#type), (2, &mut l.polyline), buf, ctx)
         }),
         7 => variant!(StopSign, |p: &mut waymo::StopSign, buf: &mut &[u8], ctx| {
             let (tag, wire_type) = decode_key(buf)?;
@@ -181,6 +168,24 @@ fn map_feature_field(f: &mut waymo::MapFeature, buf: &mut &[u8], ctx: DecodeCont
         9 => variant!(SpeedBump, |p: &mut waymo::SpeedBump, buf: &mut &[u8], ctx| polygon(&mut p.polygon, buf, ctx)),
         10 => variant!(Driveway, |p: &mut waymo::Driveway, buf: &mut &[u8], ctx| polygon(&mut p.polygon, buf, ctx)),
         _ => skip_field(wire_type, tag, buf, ctx),
+    }
+}
+
+/// One field of a message with a type and a polyline (a lane, road line or
+/// road edge), given their field numbers; the others are skipped.
+fn typed_polyline(
+    (type_tag, ty): (u32, &mut Option<i32>),
+    (points_tag, points): (u32, &mut Vec<waymo::MapPoint>),
+    buf: &mut &[u8],
+    ctx: DecodeContext,
+) -> Result<(), DecodeError> {
+    let (tag, wire_type) = decode_key(buf)?;
+    if tag == type_tag {
+        encoding::int32::merge(wire_type, ty.get_or_insert(0), buf, ctx)
+    } else if tag == points_tag {
+        map_point(wire_type, points, buf, ctx)
+    } else {
+        skip_field(wire_type, tag, buf, ctx)
     }
 }
 
