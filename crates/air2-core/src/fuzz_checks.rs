@@ -149,7 +149,9 @@ pub fn tfrecord(data: &[u8]) -> usize {
         // the whole scene path through it never panics.
         for horizon in [Horizon::Full, Horizon::History] {
             if let Ok(want) = reference_decode(&r, horizon) {
-                assert_eq!(decode_scenario(&r, horizon).ok(), Some(want), "{horizon:?}");
+                // Compared encoded: bit for bit, so a NaN equals itself.
+                let got = decode_scenario(&r, horizon).expect("prost decodes it, so must we");
+                assert!(got.encode_to_vec() == want.encode_to_vec(), "{horizon:?}: {got:?} != {want:?}");
             }
             let _ = Scene::from_womd_bytes_to(&r, horizon, &limits, "record");
         }

@@ -18,25 +18,32 @@ fn agrees(bytes: &[u8]) -> bool {
         decodes = true;
         let got = decode_scenario(bytes, horizon).unwrap_or_else(|e| panic!("prost decodes, we refuse: {e}"));
         same(&got, &want, horizon);
-        let scene = |s: &waymo::Scenario| Scene::from_womd(s, &Limits::default(), "s").map_err(|e| e.to_string());
-        assert_eq!(scene(&got), scene(&want), "{horizon:?}");
+        // The scenes agree too (as Debug text: a NaN prints as itself).
+        let scene = |s: &waymo::Scenario| {
+            format!("{:?}", Scene::from_womd(s, &Limits::default(), "s").map_err(|e| e.to_string()))
+        };
+        assert!(scene(&got) == scene(&want), "{horizon:?}: the scenes differ");
     }
     decodes
 }
 
-/// `got == want`, failing with the first field that differs (a scene's
-/// Debug dump is megabytes).
+/// `got` is `want` bit for bit (compared encoded, so a NaN the fuzzer put in
+/// equals itself), failing with the first state or feature that differs (a
+/// scene's Debug dump is megabytes).
 fn same(got: &waymo::Scenario, want: &waymo::Scenario, horizon: Horizon) {
     assert_eq!(got.tracks.len(), want.tracks.len(), "{horizon:?}: tracks");
     for (i, (g, w)) in got.tracks.iter().zip(&want.tracks).enumerate() {
-        assert_eq!(g, w, "{horizon:?}: tracks[{i}]");
+        assert_eq!(g.states.len(), w.states.len(), "{horizon:?}: tracks[{i}].states");
+        for (j, (gs, ws)) in g.states.iter().zip(&w.states).enumerate() {
+            assert!(gs.encode_to_vec() == ws.encode_to_vec(), "{horizon:?}: tracks[{i}].states[{j}]: {gs:?} != {ws:?}");
+        }
+        assert_eq!((g.id, g.object_type), (w.id, w.object_type), "{horizon:?}: tracks[{i}]");
     }
     assert_eq!(got.map_features.len(), want.map_features.len(), "{horizon:?}: map_features");
     for (i, (g, w)) in got.map_features.iter().zip(&want.map_features).enumerate() {
-        assert_eq!(g, w, "{horizon:?}: map_features[{i}]");
+        assert!(g.encode_to_vec() == w.encode_to_vec(), "{horizon:?}: map_features[{i}]: {g:?} != {w:?}");
     }
-    assert_eq!(got.dynamic_map_states, want.dynamic_map_states, "{horizon:?}: dynamic_map_states");
-    assert_eq!(got, want, "{horizon:?}: the other fields");
+    assert!(got.encode_to_vec() == want.encode_to_vec(), "{horizon:?}: the other fields");
 }
 
 #[test]
@@ -164,6 +171,16 @@ fn every_cut_of_a_record_decodes_as_prost_decodes_it_or_is_refused() {
         let _ = decode_scenario(&bytes[..cut], Horizon::History);
     }
     assert!(decoded > 0);
+}
+
+/// The fuzz target's first find: a NaN in a state, which made the two
+/// decodes compare unequal (NaN != NaN) though they were the same bits.
+#[test]
+fn a_nan_in_a_state_decodes_to_the_same_bits() {
+    let mut s = scenario(&FixtureSpec::small(8));
+    s.tracks[1].states[3].heading = Some(f32::NAN);
+    s.tracks[0].states[20].center_x = Some(f64::from_bits(0x7ff8_dead_beef_0001));
+    assert!(agrees(&s.encode_to_vec()));
 }
 
 #[test]
