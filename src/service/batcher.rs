@@ -3,10 +3,13 @@
 //! call of up to `max_batch_size` images, waiting at most `max_batch_delay`
 //! for others to join, on the batcher's own task.
 //!
-//! The batcher waits for a free session first and only then forms a batch,
-//! so batches grow under load by themselves and an idle server adds no
-//! delay beyond `max_batch_delay`. With batching off a batch is one
-//! request's rows.
+//! The batcher takes a batch's first job, then waits for a free session,
+//! and only then adds the jobs that queued meanwhile, so batches grow
+//! under load by themselves and an idle server adds no delay beyond
+//! `max_batch_delay`. With batching off a batch is one request's rows. Work
+//! whose client has gone (cancelled) or whose deadline has passed is dropped
+//! before it reaches ONNX Runtime. A failed or panicking call fails only its
+//! own batch.
 //!
 //! A model may have two kinds of sessions ([`Sessions`]): wide ones, whose
 //! intra-op threads span every core, and narrow ones of one thread. A call
@@ -15,9 +18,7 @@
 //! core; with others in the pipeline, wide calls would fight over the same
 //! cores (each thread of one call waits for the slowest), while one-thread
 //! calls side by side, and next to other requests' rasters, keep every core
-//! busy (docs/benchmarks.md, "Threads per call"). Work whose client has gone (cancelled) or whose deadline
-//! has passed is dropped before it reaches ONNX Runtime. A failed or
-//! panicking call fails only its own batch.
+//! busy (docs/benchmarks.md, "Threads per call").
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;

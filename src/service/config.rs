@@ -505,16 +505,15 @@ impl Config {
         // 0 means cores / sessions, which is at most the cores, and is
         // checked by nothing here: this bounds only what was asked for.
         let models = 1 + m.air2.len().max(1);
-        let threads = (m.intra_threads * m.sessions + self.narrow_sessions()) * models;
+        let narrow = self.narrow_sessions();
+        let threads = (m.intra_threads * m.sessions + narrow) * models;
         if threads > MAX_TOTAL_INTRA_THREADS {
             return Err(ConfigError::Invalid {
                 key: "models.intra_threads",
                 reason: format!(
                     "({} threads × {} sessions + {} single-thread sessions of models.adaptive_width) × {models} \
                      models = {threads} ONNX Runtime threads, more than {MAX_TOTAL_INTRA_THREADS}",
-                    m.intra_threads,
-                    m.sessions,
-                    self.narrow_sessions()
+                    m.intra_threads, m.sessions, narrow
                 ),
             });
         }

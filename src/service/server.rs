@@ -130,19 +130,25 @@ fn open(
     let err = |error| ServeError::Model { source_name: source.name.clone(), error };
     let wide = SessionOptions { intra_threads: cfg.intra_threads(), spinning: cfg.models.spinning };
     let narrow = SessionOptions { intra_threads: 1, ..wide };
-    let narrow_count = cfg.narrow_sessions();
     let mut metadata = None;
-    let mut sessions = Sessions { wide: Vec::new(), narrow: Vec::new(), occupancy: occupancy.clone() };
-    for i in 0..cfg.models.sessions + narrow_count {
-        let opts = if i < cfg.models.sessions { &wide } else { &narrow };
-        let (m, mut b) = load_backend(&source.bytes, kind, opts).map_err(err)?;
-        for _ in 0..cfg.models.warmup_runs {
-            warm_up(&mut b, m.raster.height as usize, m.raster.width as usize, kind == ModelKind::Air2).map_err(err)?;
+    let mut open_n = |count: usize, opts: &SessionOptions| -> Result<Vec<Box<dyn Backend>>, ServeError> {
+        let mut backends: Vec<Box<dyn Backend>> = Vec::with_capacity(count);
+        for _ in 0..count {
+            let (m, mut b) = load_backend(&source.bytes, kind, opts).map_err(err)?;
+            for _ in 0..cfg.models.warmup_runs {
+                warm_up(&mut b, m.raster.height as usize, m.raster.width as usize, kind == ModelKind::Air2)
+                    .map_err(err)?;
+            }
+            metadata = Some(m);
+            backends.push(Box::new(b));
         }
-        metadata = Some(m);
-        let pool = if i < cfg.models.sessions { &mut sessions.wide } else { &mut sessions.narrow };
-        pool.push(Box::new(b));
-    }
+        Ok(backends)
+    };
+    let sessions = Sessions {
+        wide: open_n(cfg.models.sessions, &wide)?,
+        narrow: open_n(cfg.narrow_sessions(), &narrow)?,
+        occupancy: occupancy.clone(),
+    };
     Ok((metadata.expect("at least one session"), sessions))
 }
 

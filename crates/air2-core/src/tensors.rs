@@ -153,6 +153,14 @@ impl Rows {
     pub fn is_joint(&self) -> bool {
         !self.pair_kind.is_empty()
     }
+
+    /// The image tensor of `images`, one CHW block each, in order.
+    fn set_images(&mut self, images: &[Raster]) {
+        self.image = vec![0f32; images.len() * self.chw];
+        for (img, out) in images.iter().zip(self.image.chunks_exact_mut(self.chw)) {
+            img.write_chw(out);
+        }
+    }
 }
 
 /// Model outputs for `n` rows.
@@ -324,10 +332,7 @@ impl AirSpec {
         }
         let images =
             on_two_threads(agents.len(), true, |k| self.rasterizer.render_within(scene, agents[k], None, budget))?;
-        rows.image = vec![0f32; agents.len() * rows.chw];
-        for (img, out) in images.iter().zip(rows.image.chunks_exact_mut(rows.chw)) {
-            img.write_chw(out);
-        }
+        rows.set_images(&images);
         rows.n = agents.len();
         Ok((rows, images))
     }
@@ -443,10 +448,7 @@ impl JointSpec {
                 None => self.rasterizer.render_within(scene, a, Some(b), budget),
             }
         })?;
-        rows.image = vec![0f32; 2 * rows.chw];
-        for (img, out) in images.iter().zip(rows.image.chunks_exact_mut(rows.chw)) {
-            img.write_chw(out);
-        }
+        rows.set_images(&images);
         for k in 0..2 {
             let (a, b) = (pair[k], pair[1 - k]);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());

@@ -24,7 +24,7 @@
 //! reads it skips the way prost skips unknown fields, so it can accept bytes
 //! prost would refuse in a field no scene uses, never the reverse: for bytes
 //! prost decodes, the scene is the same (tests/womd_decode.rs, and the
-//! request fuzz target's check).
+//! TFRecord fuzz target's check).
 //!
 //! Why not prost alone: its derived code cannot skip fields or stop after
 //! a prefix of a repeated one, and a second schema with those fields
@@ -209,21 +209,14 @@ fn map_point(
 ) -> Result<(), DecodeError> {
     check_wire_type(WireType::LengthDelimited, wire_type)?;
     let f64_at = |b: &[u8], i: usize| f64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
-    if let Some((&len, rest)) = buf.split_first() {
-        let body = rest.get(..usize::from(len));
-        match body {
-            Some(b) if len == 27 && b[0] == 0x09 && b[9] == 0x11 && b[18] == 0x19 => {
-                points.push(waymo::MapPoint { x: Some(f64_at(b, 1)), y: Some(f64_at(b, 10)), z: None });
-                *buf = &rest[27..];
-                return Ok(());
-            }
-            Some(b) if len == 18 && b[0] == 0x09 && b[9] == 0x11 => {
-                points.push(waymo::MapPoint { x: Some(f64_at(b, 1)), y: Some(f64_at(b, 10)), z: None });
-                *buf = &rest[18..];
-                return Ok(());
-            }
-            _ => {}
-        }
+    // x and y (tags 1 and 2, fixed64), then z (tag 3) or nothing.
+    let canonical = |b: &[u8]| b[0] == 0x09 && b[9] == 0x11 && (b.len() == 18 || b.len() == 27 && b[18] == 0x19);
+    if let Some((&len, rest)) = buf.split_first()
+        && let Some(b) = rest.get(..usize::from(len)).filter(|b| matches!(b.len(), 18 | 27) && canonical(b))
+    {
+        points.push(waymo::MapPoint { x: Some(f64_at(b, 1)), y: Some(f64_at(b, 10)), z: None });
+        *buf = &rest[b.len()..];
+        return Ok(());
     }
     let mut p = waymo::MapPoint::default();
     encoding::message::merge(wire_type, &mut p, buf, ctx)?;
