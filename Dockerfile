@@ -3,6 +3,7 @@
 # air2 container images (docs/operations.md#the-container):
 #   docker build -t air2:0.1.0 .                                  # the service (default target)
 #   docker build --target trainer -t air2-train:0.1.0 .           # the trainer, for deploy/kubernetes/training
+#   docker build --target trainer-gpu -t air2-train-gpu:0.1.0 .   # the trainer with Vulkan, for training/train-air-job.yaml
 #
 # Docker cannot run on the project's machines, so these images are not built
 # in CI. What CI does check (scripts/check-deploy.sh): hadolint, and that every
@@ -54,6 +55,38 @@ RUN groupadd --system --gid 10001 air2 \
        --home-dir /nonexistent --shell /usr/sbin/nologin air2
 COPY --from=trainer-builder /out/lib/ /usr/local/lib/
 COPY --from=trainer-builder /src/target/release/air2-train /usr/local/bin/air2-train
+USER 10001:10001
+WORKDIR /work
+ENTRYPOINT ["air2-train"]
+CMD ["--help"]
+
+# ---------------------------------------------------- trainer-gpu builder ----
+# The trainer with burn's Vulkan backend (`device = "vulkan:N"`); the feature
+# builds from crates.io alone, no GPU SDK.
+FROM source AS trainer-gpu-builder
+RUN cargo build --release --locked -p air2-train --features vulkan \
+    && mkdir -p /out/lib \
+    && cp target/release/build/air2-*/out/onnxruntime/libonnxruntime.so.* /out/lib/
+
+# ------------------------------------------------------------ trainer-gpu ----
+# Not built by default. The image brings only the Vulkan loader (libvulkan1);
+# the NVIDIA driver and its Vulkan ICD come from the host, mounted by the
+# NVIDIA container runtime for the `graphics` capability (compute,utility
+# alone brings no Vulkan ICD). NVIDIA_VISIBLE_DEVICES comes from the device
+# plugin (Kubernetes) or `docker run --gpus`.
+FROM debian:bookworm-20260824-slim AS trainer-gpu
+# As in the source stage: pinning the Debian package version would only break
+# the build at the next bookworm point release.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libvulkan1 \
+    && rm -rf /var/lib/apt/lists/* \
+    && groupadd --system --gid 10001 air2 \
+    && useradd --system --uid 10001 --gid 10001 --no-create-home --no-log-init \
+       --home-dir /nonexistent --shell /usr/sbin/nologin air2
+ENV NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics
+COPY --from=trainer-gpu-builder /out/lib/ /usr/local/lib/
+COPY --from=trainer-gpu-builder /src/target/release/air2-train /usr/local/bin/air2-train
 USER 10001:10001
 WORKDIR /work
 ENTRYPOINT ["air2-train"]

@@ -23,6 +23,14 @@ Checks:
   properties the deployment relies on (probes, drain vs grace period,
   security context, thread count, headless Service, HPA/PDB selectors,
   ConfigMap reference, the overlays' models and replicas, the Indexed Job).
+- Training on a GPU (training/train-air-job.yaml and the Dockerfile's
+  trainer-gpu target): one pod with `nvidia.com/gpu: 1` and the GPU
+  toleration, `train-air --resume`, the ConfigMap's air.toml (TOML, only
+  TrainConfig's keys, a Vulkan device, `out` on the run PVC, the examples
+  Job's shards on their read-only mount, 0 < checkpoint_every <= steps), the
+  image (workspace version, the trainer-gpu target: `--features vulkan`,
+  libvulkan1, NVIDIA_DRIVER_CAPABILITIES with graphics), and kubectl's
+  reading of the file (`kubectl kustomize` of a folder listing it).
 - Compose: parses; services, ports, pinned images, mounted files exist; the
   Prometheus target is air2's metrics port; Grafana provisioning parses.
 - Grafana dashboard: valid JSON, unique panel ids, every query uses only
@@ -265,6 +273,89 @@ def check_dockerfile(path: Path, hadolint: str) -> None:
     check(bool(libs) and libs[0].split()[-1] == "/usr/local/lib/" and any(
         w == "COPY" and a.endswith("/usr/local/bin/air2") for _, w, a, _ in tail),
         f"{name}: ONNX Runtime {ver} in /usr/local/lib, beside ../lib of /usr/local/bin/air2")
+    if any(st["alias"].startswith("trainer") for st in dockerfile_stages(instrs)):
+        check_trainer_targets(path, instrs)
+
+
+def workspace_version() -> str:
+    return tomllib.loads((ROOT / "Cargo.toml").read_text())["workspace"]["package"]["version"]
+
+
+def dockerfile_stages(instrs: list[tuple[int, str, str, list[str]]]) -> list[dict]:
+    """One dict per FROM: alias, base image and the stage's instructions."""
+    stages: list[dict] = []
+    for ins in instrs:
+        if ins[1] == "FROM":
+            m = re.match(r"^(?:--platform=\S+\s+)?(\S+)(?:\s+AS\s+(\S+))?$", ins[2], re.I)
+            stages.append({"alias": (m.group(2) or "").lower(), "image": m.group(1), "instrs": []})
+        elif stages:
+            stages[-1]["instrs"].append(ins)
+    return stages
+
+
+def build_commands(path: Path) -> dict[str, str]:
+    """Target ("" for the default) -> image of the header's `docker build` lines."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        m = re.search(r"docker build (?:--target (\S+) )?-t (\S+) \.(\s|$)", line)
+        if m:
+            out[m.group(1) or ""] = m.group(2)
+    return out
+
+
+# The trainer images: target -> cargo features its build must have ("" none).
+TRAINER_TARGETS = {"trainer": "", "trainer-gpu": "vulkan"}
+
+
+def check_trainer_targets(path: Path, instrs: list[tuple[int, str, str, list[str]]]) -> None:
+    """The trainer targets: CPU (`trainer`) and Vulkan (`trainer-gpu`)."""
+    name = rel(path)
+    stages = {st["alias"]: st for st in dockerfile_stages(instrs)}
+    runtime_base = stages.get("runtime", {}).get("image")
+    version = workspace_version()
+    header = build_commands(path)
+    trainer_features = tomllib.loads((ROOT / "trainer" / "Cargo.toml").read_text()).get("features", {})
+    for target, feature in TRAINER_TARGETS.items():
+        st = stages.get(target)
+        if not check(st is not None, f"{name}: target {target} is a stage"):
+            continue
+        tn = f"{name}: {target}"
+        check(st["image"] == runtime_base, f"{tn} is FROM the runtime's base {runtime_base}", st["image"])
+        ins = st["instrs"]
+        users = [a for _, w, a, _ in ins if w == "USER"]
+        u = (users[-1] if users else "0").split(":")[0]
+        check(u.isdigit() and int(u) >= 10000, f"{tn} runs as a fixed non-root UID", f"USER {users}")
+        ep = [a for _, w, a, _ in ins if w == "ENTRYPOINT"]
+        check(ep == ['["air2-train"]'], f"{tn}: ENTRYPOINT air2-train", str(ep))
+        copies = [copy_args(a) for _, w, a, _ in ins if w == "COPY"]
+        bins = [f.get("from", "") for f, ws in copies if ws and ws[-1] == "/usr/local/bin/air2-train"]
+        libs = [f.get("from", "") for f, ws in copies if ws[:1] == ["/out/lib/"] and ws[-1] == "/usr/local/lib/"]
+        builder = bins[0].lower() if bins else ""
+        check(bool(bins) and libs == bins[:1], f"{tn}: air2-train in /usr/local/bin, ONNX Runtime in /usr/local/lib, both from one builder",
+              f"binary from {bins}, libraries from {libs}")
+        builds = [a for _, w, a, _ in stages.get(builder, {}).get("instrs", []) if w == "RUN" and "cargo build" in a]
+        cargo = builds[0] if builds else ""
+        check(re.search(r"-p air2-train(\s|$)", cargo) is not None, f"{tn}: its builder {builder or '?'} builds -p air2-train", cargo)
+        m = re.search(r"--features[ =](\S+)", cargo)
+        got = m.group(1) if m else ""
+        check(got == feature, f"{tn}: built with cargo features [{feature}]", f"`{cargo}` has [{got}]")
+        if feature:
+            check(all(f in trainer_features for f in feature.split(",")), f"{tn}: trainer/Cargo.toml has the feature {feature}",
+                  str(sorted(trainer_features)))
+        image = header.get(target, "")
+        check(image.endswith(":" + version), f"{name}: the header's build command for {target} tags it {version}", image or "no command")
+        if target == "trainer-gpu":
+            apt = " ".join(a for _, w, a, _ in ins if w == "RUN" and "apt-get install" in a)
+            check(re.search(r"apt-get install -y --no-install-recommends (\S+ )*libvulkan1(\s|$)", apt) is not None
+                  and "rm -rf /var/lib/apt/lists/*" in apt,
+                  f"{tn}: installs the Vulkan loader (libvulkan1, no recommends, lists removed)", apt)
+            env = " ".join(a for _, w, a, _ in ins if w == "ENV")
+            m = re.search(r"NVIDIA_DRIVER_CAPABILITIES=(\S+)", env)
+            caps = set(m.group(1).strip('"').split(",")) if m else set()
+            check({"compute", "utility", "graphics"} <= caps,
+                  f"{tn}: NVIDIA_DRIVER_CAPABILITIES has compute,utility,graphics (graphics brings the Vulkan ICD)", env)
 
 
 # ---------------------------------------------------------------- air2.toml --
@@ -505,6 +596,7 @@ def check_kubernetes(ks: Kustomize | None, drain_s: float) -> None:
           "training: the wrapper runs air2-train examples per index into /shards/part-$i")
     r = subprocess.run(["sh", "-n", "-c", script], capture_output=True, text=True)
     check(r.returncode == 0, "training: the wrapper is valid POSIX sh (sh -n)", r.stderr.strip())
+    check_train_job(job, ks)
 
     if ks is None:
         check(False, "kustomize build", "no kubectl (set AIR2_KUBECTL or put kubectl on the PATH; scripts/check-deploy.sh says how to install it)")
@@ -521,6 +613,154 @@ def check_kubernetes(ks: Kustomize | None, drain_s: float) -> None:
         docs = load_yaml_docs(text)
         validate_docs(docs, f"kustomize build {o}")
         check_rendered(o, docs, drain_s)
+
+
+def struct_fields(src: str, struct: str) -> set[str]:
+    """The field names of `pub struct NAME { ... }` in Rust source."""
+    m = re.search(r"pub struct " + re.escape(struct) + r" \{(.*?)^\}", src, re.S | re.M)
+    return set(re.findall(r"^\s*pub (\w+):", m.group(1), re.M)) if m else set()
+
+
+def under(path: str, mount: str | None) -> bool:
+    return bool(mount) and os.path.normpath(path).startswith(mount.rstrip("/") + "/")
+
+
+def check_train_job(examples: dict, ks: Kustomize | None) -> None:
+    """training/train-air-job.yaml: train-air on one GPU, resumable."""
+    f = K8S / "training" / "train-air-job.yaml"
+    name = "training/train-air"
+    if not check(f.exists(), f"{name}: {rel(f)} exists"):
+        return
+    try:
+        docs = load_yaml_docs(f.read_text())
+    except yaml.YAMLError as e:
+        check(False, f"{name}: parses", str(e))
+        return
+    check(True, f"{name}: parses ({len(docs)} objects)")
+    kinds = sorted(d.get("kind", "?") for d in docs)
+    if not check(kinds == ["ConfigMap", "Job", "PersistentVolumeClaim"], f"{name}: one ConfigMap, one PersistentVolumeClaim, one Job", str(kinds)):
+        return
+    cm, pvc, job = (by_kind(docs, k)[0] for k in ("ConfigMap", "PersistentVolumeClaim", "Job"))
+    check(pvc["spec"].get("accessModes") == ["ReadWriteOnce"], f"{name}: the run PVC is ReadWriteOnce", str(pvc["spec"].get("accessModes")))
+    js = job["spec"]
+    pod = js["template"]["spec"]
+    check(js.get("completions", 1) == 1 and js.get("parallelism", 1) == 1 and "completionMode" not in js,
+          f"{name}: one pod (completions 1, parallelism 1)")
+    rp = pod.get("restartPolicy")
+    check(rp in ("Never", "OnFailure") and js.get("backoffLimit", 6) >= 1,
+          f"{name}: a failed pod is retried (restartPolicy {rp}, backoffLimit {js.get('backoffLimit', 6)})")
+    if "podFailurePolicy" in js:
+        rules = js["podFailurePolicy"].get("rules", [])
+        ignores = any(r.get("action") == "Ignore" and any(
+            c.get("type") == "DisruptionTarget" and c.get("status") == "True" for c in r.get("onPodConditions", [])) for r in rules)
+        check(rp == "Never" and ignores, f"{name}: podFailurePolicy does not count preemption (DisruptionTarget) against backoffLimit")
+    cts = pod.get("containers", [])
+    if not check(len(cts) == 1, f"{name}: one container", str(len(cts))):
+        return
+    c = cts[0]
+    res = c.get("resources", {})
+    lim, req = res.get("limits", {}), res.get("requests", {})
+    gpu = lim.get("nvidia.com/gpu")
+    check(str(gpu) == "1" and str(req.get("nvidia.com/gpu", gpu)) == "1", f"{name}: limits nvidia.com/gpu: 1", f"limits {gpu!r}, requests {req.get('nvidia.com/gpu')!r}")
+    check(all(lim.get(k) and req.get(k) for k in ("cpu", "memory")), f"{name}: CPU and memory requests and limits")
+    tol = pod.get("tolerations", [])
+    check(any(t.get("key") == "nvidia.com/gpu" and t.get("effect") in ("NoSchedule", None) and t.get("operator") in ("Exists", "Equal")
+              for t in tol), f"{name}: tolerates the nvidia.com/gpu NoSchedule taint", str(tol))
+    env = {e["name"]: e.get("value", "") for e in c.get("env", [])}
+    if "NVIDIA_DRIVER_CAPABILITIES" in env:
+        check("graphics" in env["NVIDIA_DRIVER_CAPABILITIES"].split(","), f"{name}: NVIDIA_DRIVER_CAPABILITIES has graphics (the Vulkan ICD)",
+              env["NVIDIA_DRIVER_CAPABILITIES"])
+
+    cmd = [*c.get("command", []), *c.get("args", [])]
+    check(cmd[:2] == ["air2-train", "train-air"] and "--resume" in cmd, f"{name}: runs `air2-train train-air ... --resume`", " ".join(cmd))
+
+    mounts = {m["name"]: m for m in c.get("volumeMounts", [])}
+    vols = {v["name"]: v for v in pod.get("volumes", [])}
+
+    def mount_of(pred) -> dict:
+        return next((mounts[n] for n, v in vols.items() if n in mounts and pred(v)), {})
+
+    ex_pod = examples["spec"]["template"]["spec"]
+    ex_ct = ex_pod["containers"][0]
+    ex_vol = next((m["name"] for m in ex_ct.get("volumeMounts", []) if m["mountPath"] == "/shards"), None)
+    ex_claim = next((v.get("persistentVolumeClaim", {}).get("claimName") for v in ex_pod.get("volumes", []) if v["name"] == ex_vol), None)
+    shards = mount_of(lambda v: v.get("persistentVolumeClaim", {}).get("claimName") == ex_claim)
+    shards_path = shards.get("mountPath")
+    check(bool(shards), f"{name}: mounts the examples Job's shards claim {ex_claim}")
+    check(shards.get("readOnly") is True and vols.get(shards.get("name"), {}).get("persistentVolumeClaim", {}).get("readOnly") is True,
+          f"{name}: the shards are mounted read-only (mount and claim)")
+    run = mount_of(lambda v: v.get("persistentVolumeClaim", {}).get("claimName") == pvc["metadata"]["name"])
+    run_path = run.get("mountPath")
+    check(bool(run) and not run.get("readOnly"), f"{name}: the run PVC {pvc['metadata']['name']} is mounted read-write", str(run))
+    conf = mount_of(lambda v: v.get("configMap", {}).get("name") == cm["metadata"]["name"])
+    conf_path = cmd[cmd.index("--config") + 1] if "--config" in cmd[:-1] else ""
+    key = os.path.relpath(conf_path, conf.get("mountPath", "/")) if conf_path else ""
+    ok = under(conf_path, conf.get("mountPath")) and key in cm.get("data", {})
+    check(ok, f"{name}: --config {conf_path} is the ConfigMap's {key or '?'}", f"ConfigMap mounted at {conf.get('mountPath')}, keys {list(cm.get('data', {}))}")
+
+    psc, csc = pod.get("securityContext", {}), c.get("securityContext", {})
+    check(psc.get("runAsNonRoot") is True and psc.get("runAsUser", 0) >= 10000, f"{name}: pod runs as non-root UID")
+    check(csc.get("readOnlyRootFilesystem") is True and csc.get("allowPrivilegeEscalation") is False
+          and csc.get("capabilities", {}).get("drop") == ["ALL"], f"{name}: read-only root, no privilege escalation, all capabilities dropped")
+    tmp = mounts.get(next((n for n, v in vols.items() if "emptyDir" in v and mounts.get(n, {}).get("mountPath") == "/tmp"), ""))
+    check(tmp is not None, f"{name}: /tmp is an emptyDir (the root is read-only)")
+    writable = [m["mountPath"] for m in mounts.values() if not m.get("readOnly")]
+    if "XDG_CACHE_HOME" in env:
+        check(any(under(env["XDG_CACHE_HOME"], w) for w in writable), f"{name}: XDG_CACHE_HOME {env['XDG_CACHE_HOME']} is on a writable mount")
+
+    image = c.get("image", "")
+    version = workspace_version()
+    ex_image = ex_ct.get("image", "")
+    repo, _, tag = image.rpartition(":")
+    ex_repo, _, ex_tag = ex_image.rpartition(":")
+    check(tag == version == ex_tag, f"{name}: image tag {tag} is the workspace version {version}, as the examples Job's ({ex_image})")
+    check(repo == ex_repo + "-gpu", f"{name}: image {repo} is the examples Job's {ex_repo} + -gpu")
+    built = build_commands(ROOT / "Dockerfile").get("trainer-gpu", "")
+    check(bool(built) and image.rsplit("/", 1)[-1] == built.rsplit("/", 1)[-1],
+          f"{name}: the image is the Dockerfile's trainer-gpu target", f"{image} vs `docker build --target trainer-gpu -t {built}`")
+
+    # The config: what train-air reads (TrainConfig has deny_unknown_fields).
+    try:
+        cfg = tomllib.loads(cm.get("data", {}).get(key, ""))
+        check(True, f"{name}: the ConfigMap's {key} parses as TOML")
+    except tomllib.TOMLDecodeError as e:
+        check(False, f"{name}: the ConfigMap's {key} parses as TOML", str(e))
+        return
+    fields = struct_fields((ROOT / "trainer" / "src" / "train.rs").read_text(), "TrainConfig")
+    if check(bool(fields), f"{name}: TrainConfig's fields found in trainer/src/train.rs"):
+        unknown = sorted(set(cfg) - fields)
+        check(not unknown, f"{name}: every key of {key} is a TrainConfig field", ", ".join(unknown))
+    dev = str(cfg.get("device", ""))
+    check(all(d.strip().startswith("vulkan") for d in dev.split(",")), f"{name}: device {dev!r} is Vulkan")
+    out = str(cfg.get("out", ""))
+    check(under(out, run_path), f"{name}: out {out!r} is on the run PVC ({run_path})")
+    sh = cfg.get("shards", [])
+    check(bool(sh) and all(under(str(p), shards_path) for p in sh), f"{name}: every shards entry is under the read-only {shards_path}", str(sh))
+    n = examples["spec"].get("completions", 0)
+    want = [f"/shards/part-{i}" for i in range(n)]
+    check([os.path.normpath(str(p)) for p in sh] == want, f"{name}: shards are the examples Job's {n} parts /shards/part-0..{n - 1}",
+          f"{len(sh)} entries")
+    anchors = str(cfg.get("anchors", ""))
+    check(under(anchors, shards_path) or under(anchors, run_path), f"{name}: anchors {anchors!r} is on the shards or run volume")
+    steps, every = cfg.get("steps", 200), cfg.get("checkpoint_every", 50)
+    check(isinstance(every, int) and isinstance(steps, int) and 0 < every <= steps, f"{name}: 0 < checkpoint_every ({every}) <= steps ({steps})")
+
+    # kubectl's own reading of the file: `kubectl kustomize` of a folder that
+    # lists it (no cluster), as for the base and overlays, then the schemas.
+    if ks is not None:
+        d = OUT / "train-air-job"
+        d.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(f, d / f.name)
+        (d / "kustomization.yaml").write_text(f"apiVersion: kustomize.config.k8s.io/v1beta1\nkind: Kustomization\nresources:\n  - {f.name}\n")
+        try:
+            rendered = load_yaml_docs(ks.build(d))
+        except RuntimeError as e:
+            check(False, f"{name}: kubectl kustomize reads it", str(e))
+            return
+        key_of = lambda x: (x.get("kind"), x["metadata"]["name"])  # noqa: E731
+        same = sorted(rendered, key=key_of) == sorted(docs, key=key_of)
+        check(same, f"{name}: kubectl kustomize reads it unchanged ({ks.version()})")
+        validate_docs(rendered, f"kubectl kustomize {name}")
 
 
 # ------------------------------------------------------------------ compose --

@@ -21,26 +21,26 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use burn::module::Module;
 use burn::nn::{Dropout, DropoutConfig, Initializer, Linear, LinearConfig};
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::AdamWConfig;
 use burn::tensor::activation::{log_softmax, relu};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use air2_core::anchors::{AnchorSet, K};
 use air2_core::contract::{AirIdentity, METADATA_KEY, ModelKind, ModelMetadata, RasterMode, io};
 use air2_core::features::FEATURE_LEN;
 use air2_core::frame::PAIR_KINDS;
-use air2_core::raster::unit;
-use air2_core::scene::{AgentType, FUTURE_STEPS};
+use air2_core::scene::FUTURE_STEPS;
 use air2_onnx::{Dim, GraphBuilder};
 
-use crate::examples::{Shard, ShardKind, ShardMeta};
+use crate::data::{Columns, Source, Unit, UnitKind};
+use crate::examples::{ShardKind, ShardMeta};
 use crate::model::{AirNet, AirOutput, Constants, SHARED, linear, onnx_select};
 use crate::train::{TouchParams, checkpoint, learning_rate, masked_sq_error, pick_mode, progress, resume_from};
 
@@ -206,8 +206,20 @@ pub struct Weights {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Air2Config {
-    /// Interaction shards (`examples --kind interaction-green`).
+    /// Interaction shards (`examples --kind interaction-green` or
+    /// `interaction-rerasterized`), read as a stream.
+    #[serde(default)]
     pub shards: Vec<PathBuf>,
+    /// Or WOMD TFRecord files, rasterized while training (green partners).
+    #[serde(default)]
+    pub scenarios: Vec<PathBuf>,
+    /// `flex`, `vulkan:N`, ...; several, comma-separated, train data parallel.
+    #[serde(default = "crate::train::default_device")]
+    pub device: String,
+    #[serde(default = "crate::train::default_prefetch")]
+    pub prefetch: usize,
+    #[serde(default = "crate::train::default_shuffle_buffer")]
+    pub shuffle_buffer: usize,
     /// The anchors the AIR model was trained with.
     pub anchors: PathBuf,
     /// The AIR run folder to start from (its checkpoint).
@@ -256,55 +268,37 @@ fn default_one() -> f32 {
     1.0
 }
 
-#[derive(Clone, Copy)]
-struct Pair {
-    shard: usize,
-    /// Row of agent 0; agent 1 is the next row.
-    row: usize,
-    anchors: [usize; 2],
-}
-
-fn pair_batch(shards: &[Shard], pairs: &[Pair], device: &Device) -> PairBatch {
+/// The tensors of `pairs` (two rows each) on `device`: agent 0 of every
+/// pair first, then agent 1.
+pub fn pair_batch(pairs: &[&Unit], raster: &air2_core::raster::RasterConfig, device: &Device) -> PairBatch {
     let n = pairs.len();
-    let raster = &shards[0].meta.raster;
     let (h, w) = (raster.height as usize, raster.width as usize);
-    let mut image = Vec::with_capacity(2 * n * 3 * h * w);
-    let mut features = Vec::with_capacity(2 * n * FEATURE_LEN);
-    let (mut agent_type, mut partner_type) = (vec![0f32; 2 * n * 3], vec![0f32; 2 * n * 3]);
-    let mut pair_kind = vec![0f32; 2 * n * PAIR_KINDS];
-    let mut anchor = Vec::with_capacity(2 * n);
-    let mut future = Vec::with_capacity(2 * n * FUTURE_STEPS * 2);
-    let mut valid = Vec::with_capacity(2 * n * FUTURE_STEPS);
-    for k in 0..2 {
-        for (i, p) in pairs.iter().enumerate() {
-            let s = &shards[p.shard];
-            let r = p.row + k;
-            let row = k * n + i;
-            image.extend(s.image(r).iter().map(|&b| unit(b)));
-            features.extend(s.features(r));
-            agent_type[row * 3 + s.agent_type(r)] = 1.0;
-            partner_type[row * 3 + s.partner_type(r).unwrap_or(0)] = 1.0;
-            pair_kind[row * PAIR_KINDS + s.pair_kind(r).unwrap_or(PAIR_KINDS - 1)] = 1.0;
-            anchor.push(p.anchors[k] as i64);
-            future.extend(s.future(r));
-            valid.extend(s.valid(r).into_iter().map(|v| if v { 1.0f32 } else { 0.0 }));
-        }
-    }
+    let rows = (0..2).flat_map(|k| pairs.iter().map(move |p| &p.rows[k]));
+    let c = Columns::of(rows.collect::<Vec<_>>().into_iter(), PAIR_KINDS);
+    let anchor: Vec<i64> = (0..2).flat_map(|k| pairs.iter().map(move |p| p.anchors[k] as i64)).collect();
     let m = 2 * n;
     PairBatch {
-        image: Tensor::from_data(TensorData::new(image, [m, 3, h, w]), device),
-        features: Tensor::from_data(TensorData::new(features, [m, FEATURE_LEN]), device),
-        agent_type: Tensor::from_data(TensorData::new(agent_type, [m, 3]), device),
-        partner_type: Tensor::from_data(TensorData::new(partner_type, [m, 3]), device),
-        pair_kind: Tensor::from_data(TensorData::new(pair_kind, [m, PAIR_KINDS]), device),
+        image: Tensor::from_data(TensorData::new(c.image, [m, 3, h, w]), device),
+        features: Tensor::from_data(TensorData::new(c.features, [m, FEATURE_LEN]), device),
+        agent_type: Tensor::from_data(TensorData::new(c.agent_type, [m, 3]), device),
+        partner_type: Tensor::from_data(TensorData::new(c.partner_type, [m, 3]), device),
+        pair_kind: Tensor::from_data(TensorData::new(c.pair_kind, [m, PAIR_KINDS]), device),
         anchor: Tensor::from_data(TensorData::new(anchor, [m]), device),
-        future: Tensor::from_data(TensorData::new(future, [m, FUTURE_STEPS, 2]), device),
-        valid: Tensor::from_data(TensorData::new(valid, [m, FUTURE_STEPS]), device),
+        future: Tensor::from_data(TensorData::new(c.future, [m, FUTURE_STEPS, 2]), device),
+        valid: Tensor::from_data(TensorData::new(c.valid, [m, FUTURE_STEPS]), device),
     }
 }
 
 /// Trains (or resumes) an AIR² run; returns the exported model's path.
 pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
+    let devices = crate::parallel::Devices::new(crate::device::open_list(&cfg.device)?);
+    let source = crate::data::open(
+        &cfg.shards,
+        &cfg.scenarios,
+        UnitKind::Pair,
+        ShardKind::InteractionGreen,
+        cfg.shuffle_buffer,
+    )?;
     let out = &cfg.out;
     std::fs::create_dir_all(out.join("checkpoint"))?;
     std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
@@ -312,97 +306,75 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
         &std::fs::read_to_string(&cfg.anchors).with_context(|| cfg.anchors.display().to_string())?,
     )?;
     let consts = Constants::new(&anchors);
-    let shards: Vec<Shard> = cfg.shards.iter().map(|p| Shard::open(p)).collect::<Result<_, _>>()?;
-    let raster = shards.first().context("no shards")?.meta.raster.clone();
-    let mode = shards[0].meta.kind;
-    if !matches!(mode, ShardKind::InteractionGreen | ShardKind::InteractionRerasterized)
-        || shards.iter().any(|s| s.meta.kind != mode || s.meta.raster != raster)
-    {
-        bail!("train-air2 needs interaction shards of one kind (green or re-rasterized) and one raster config");
-    }
-    let raster_mode = if mode == ShardKind::InteractionGreen { RasterMode::Green } else { RasterMode::Rerasterized };
-    // Which AIR model drew the partners: the model records it, and the
-    // server serves it with that AIR model only.
-    let partner_air = match raster_mode {
-        RasterMode::Green => None,
-        RasterMode::Rerasterized => Some(shards_air(shards.iter().map(|s| &s.meta), &cfg.shards)?),
-    };
-    // Pairs, grouped by the pair's rarer type (cyclist > pedestrian > vehicle)
-    // and sampled with equal probability per group.
-    let mut by_class: [Vec<Pair>; 3] = Default::default();
-    for (si, s) in shards.iter().enumerate() {
-        for r in (0..s.meta.rows).step_by(2) {
-            let types = [s.agent_type(r), s.agent_type(r + 1)];
-            let a: Vec<usize> = (0..2)
-                .filter_map(|k| {
-                    let t = anchors.base.deviation(&s.trajectory(r + k), &s.features(r + k));
-                    anchors.nearest_anchor(AgentType::PREDICTED[types[k]], &t.points, &t.valid).ok()
-                })
-                .collect();
-            if a.len() == 2 {
-                by_class[types[0].max(types[1])].push(Pair { shard: si, row: r, anchors: [a[0], a[1]] });
+    let raster = source.raster().clone();
+    let (raster_mode, partner_air) = match &source {
+        Source::Scenes(_) => (RasterMode::Green, None),
+        Source::Shards(set) => match set.kind() {
+            ShardKind::InteractionGreen => (RasterMode::Green, None),
+            // Which AIR model drew the partners: the model records it, and
+            // the server serves it with that AIR model only.
+            ShardKind::InteractionRerasterized => {
+                (RasterMode::Rerasterized, Some(shards_air(set.metas.iter(), &cfg.shards)?))
             }
-        }
-    }
-    let classes: Vec<usize> = (0..3).filter(|&c| !by_class[c].is_empty()).collect();
-    if classes.is_empty() {
-        bail!("the shards hold no usable pairs");
-    }
+            ShardKind::Marginal => {
+                bail!("train-air2 needs interaction shards of one kind (green or re-rasterized) and one raster config")
+            }
+        },
+    };
+    let source = Arc::new(source);
 
-    let device = Device::flex().autodiff();
+    let device = devices.main();
     device.seed(cfg.seed);
     // The backbone is the AIR run's.
     let air_cfg: crate::train::TrainConfig = toml::from_str(
         &std::fs::read_to_string(cfg.air_run.join("config.toml"))
             .with_context(|| format!("{}/config.toml", cfg.air_run.display()))?,
     )?;
-    let air = crate::train::init_model(&device, cfg.seed, air_cfg.backbone_kind()?)
-        .try_load_file(cfg.air_run.join("checkpoint/model.bpk"))
+    let air = crate::train::init_model(device, cfg.seed, air_cfg.backbone_kind()?)
+        .try_load_file(crate::train::checkpoint_file(&cfg.air_run, "model")?)
         .map_err(|e| anyhow::anyhow!("loading the AIR checkpoint of {}: {e:?}", cfg.air_run.display()))?;
-    let model = Air2Net::new(air, &device);
+    let model = Air2Net::new(air, device);
     model.visit(&mut TouchParams);
     let optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
     let (mut model, mut optim, start) = resume_from(out, model, optim, resume)?;
     let weights = Weights { w_cls: cfg.w_cls, w_reg: cfg.w_reg, w_m: cfg.w_m, w_int: cfg.w_interaction };
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0a1e2);
-    let draw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Pair> {
-        (0..cfg.batch_size)
-            .map(|_| {
-                let c = classes[rng.random_range(0..classes.len())];
-                by_class[c][rng.random_range(0..by_class[c].len())]
-            })
-            .collect()
-    };
-    for _ in 0..start {
-        draw(&mut rng);
-    }
+    let batches = source.clone().prefetch(
+        start..cfg.steps,
+        cfg.batch_size,
+        cfg.seed ^ 0x0a1e2,
+        cfg.prefetch,
+        Arc::new(anchors.clone()),
+    );
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("log.jsonl"))?;
     let bar = progress(cfg.steps as u64, "steps");
     bar.set_position(start as u64);
     let started = Instant::now();
+    tracing::info!(device = %cfg.device, replicas = devices.len(), start, "training AIR²");
     for step in start..cfg.steps {
         let t0 = Instant::now();
-        let b = pair_batch(&shards, &draw(&mut rng), &device);
-        let o = model.forward(
-            b.image.clone(),
-            b.features.clone(),
-            b.agent_type.clone(),
-            b.partner_type.clone(),
-            b.pair_kind.clone(),
-            &consts,
-        );
-        let [loss, cls, marginal, reg] = air2_loss(&o, &b, &weights);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let host = batches.next()?;
+        let waited = t0.elapsed().as_secs_f64();
+        let (grads, v) = crate::parallel::gradients(&model, &devices, &host.units, |m: &Air2Net, pairs, device| {
+            let b = pair_batch(pairs, &raster, device);
+            let o = m.forward(
+                b.image.clone(),
+                b.features.clone(),
+                b.agent_type.clone(),
+                b.partner_type.clone(),
+                b.pair_kind.clone(),
+                &consts,
+            );
+            air2_loss(&o, &b, &weights).into()
+        });
         let lr = learning_rate(cfg.learning_rate, cfg.warmup_steps, cfg.steps, step);
         model = optim.step(lr, model, grads);
-        let v = [loss, cls, marginal, reg].map(|t| t.into_scalar::<f32>());
         if !v[0].is_finite() {
             bail!("loss is {} at step {step}", v[0]);
         }
         writeln!(
             log,
             "{}",
-            serde_json::json!({"step": step, "loss": v[0], "cls": v[1], "marginal": v[2], "reg": v[3], "lr": lr, "seconds": t0.elapsed().as_secs_f64()})
+            serde_json::json!({"step": step, "loss": v[0], "cls": v[1], "marginal": v[2], "reg": v[3], "lr": lr, "seconds": t0.elapsed().as_secs_f64(), "data_wait_seconds": waited, "peak_rss_bytes": crate::train::peak_rss_bytes()})
         )?;
         bar.inc(1);
         bar.set_message(format!("loss {:.2} (cls {:.3}, m {:.3}, reg {:.2})", v[0], v[1], v[2], v[3]));
@@ -410,15 +382,16 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
             checkpoint(&model, &optim, out, step + 1)?;
         }
     }
+    drop(batches);
     bar.finish_and_clear();
     tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
     crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
     let valid = model.valid();
     let path = out.join("air2.onnx");
     export(cfg, &valid, &anchors, &raster, raster_mode, partner_air.as_ref(), &path)?;
-    let first: Vec<Pair> = by_class.iter().flatten().take(2).copied().collect();
-    let diff = verify_export(&valid, &consts, &std::fs::read(&path)?, &shards, &first)?;
-    tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime joint logits on shard pairs");
+    let first = crate::data::first_units(&source, 2, &anchors, UnitKind::Pair)?;
+    let diff = verify_export(&valid, &consts, &std::fs::read(&path)?, &first, &raster, &devices.inner[0])?;
+    tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime joint logits on the first pairs");
     if diff > 1e-4 {
         bail!("exported model differs from burn by {diff} (> 1e-4)");
     }
@@ -426,20 +399,21 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
 }
 
 /// The largest difference between burn's and ONNX Runtime's joint logits
-/// (unmasked cells) on `pairs`.
+/// (unmasked cells) on `pairs`, burn computing on `device`.
 fn verify_export(
     model: &Air2Net,
     consts: &Constants,
     onnx: &[u8],
-    shards: &[Shard],
-    pairs: &[Pair],
+    pairs: &[Unit],
+    raster: &air2_core::raster::RasterConfig,
+    device: &Device,
 ) -> anyhow::Result<f32> {
     use ort::value::Tensor as OrtTensor;
     if pairs.is_empty() {
         return Ok(0.0);
     }
-    let device = Device::flex();
-    let b = pair_batch(shards, pairs, &device);
+    let refs: Vec<&Unit> = pairs.iter().collect();
+    let b = pair_batch(&refs, raster, device);
     use crate::model::tensor_vec as v;
     let out = model.forward(
         b.image.clone(),
@@ -451,7 +425,7 @@ fn verify_export(
     );
     let burn_joint = v(out.joint);
     let n = 2 * pairs.len();
-    let (h, w) = (shards[0].meta.raster.height as usize, shards[0].meta.raster.width as usize);
+    let (h, w) = (raster.height as usize, raster.width as usize);
     let mut session = air2::runtime::session_from_memory(onnx, &air2::runtime::SessionOptions::default())?;
     let err = |e: ort::Error| anyhow::anyhow!("ONNX Runtime: {e}");
     let outputs = session
@@ -670,7 +644,7 @@ mod tests {
                 &consts,
             );
             let loss = o.joint.slice([0..2, 0..8, 0..8]).exp().mean() + o.air.trajectories.square().mean();
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &model);
             // Large enough steps that the zero-initialised heads matter.
             model = optim.step(1e-2, model, grads);
         }

@@ -5,17 +5,24 @@
 
 mod anchors_cmd;
 mod calibrate;
+mod data;
+mod device;
 mod eval;
 mod examples;
 mod joint;
 mod model;
+mod parallel;
 mod plot;
 mod record_air;
 mod score;
 mod sensitivity;
 mod simulate;
 mod stats;
+#[cfg(test)]
+mod testkit;
 mod train;
+#[cfg(all(test, feature = "vulkan"))]
+mod vulkan_tests;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -81,6 +88,10 @@ enum Command {
         /// Continue from the run folder's checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Overrides the config's `device`: `flex`, `vulkan:0`, `vulkan:cpu`,
+        /// or several comma-separated (data parallel).
+        #[arg(long)]
+        device: Option<String>,
     },
     /// Train AIR² (joint head) from an AIR run; writes RUN/air2.onnx.
     TrainAir2 {
@@ -88,6 +99,9 @@ enum Command {
         config: PathBuf,
         #[arg(long)]
         resume: bool,
+        /// Overrides the config's `device` (as for train-air).
+        #[arg(long)]
+        device: Option<String>,
     },
     /// Export a run folder's checkpoint as ONNX.
     Export {
@@ -264,20 +278,22 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Inspect { scenarios } => stats::inspect(&scenarios),
         Command::Simulate(args) => simulate(&args),
-        Command::TrainAir { config, resume } => {
-            let cfg: train::TrainConfig = toml::from_str(
+        Command::TrainAir { config, resume, device } => {
+            let mut cfg: train::TrainConfig = toml::from_str(
                 &std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?,
             )
             .with_context(|| format!("{}", config.display()))?;
+            cfg.device = device.unwrap_or(cfg.device);
             let model = train::train_air(&cfg, resume)?;
             println!("{}", model.display());
             Ok(())
         }
-        Command::TrainAir2 { config, resume } => {
-            let cfg: joint::Air2Config = toml::from_str(
+        Command::TrainAir2 { config, resume, device } => {
+            let mut cfg: joint::Air2Config = toml::from_str(
                 &std::fs::read_to_string(&config).with_context(|| format!("reading {}", config.display()))?,
             )
             .with_context(|| format!("{}", config.display()))?;
+            cfg.device = device.unwrap_or(cfg.device);
             let model = joint::train_air2(&cfg, resume)?;
             println!("{}", model.display());
             Ok(())

@@ -1,41 +1,58 @@
-//! `air2-train train-air`: the AIR training loop on the flex CPU backend,
-//! and `export`.
+//! `air2-train train-air`: the AIR training loop, and `export`.
 //!
-//! Examples come from marginal shards; each step samples the three agent
-//! types with equal probability (WOMD is mostly vehicles), assigns each
-//! example its nearest anchor (docs/method.md §4, the library's `nearest_anchor`),
+//! Examples stream from marginal shards or scenario files (`crate::data`);
+//! each step samples the three agent types with equal probability (WOMD is
+//! mostly vehicles), assigns each example its nearest anchor (docs/method.md
+//! §4, the library's `nearest_anchor`),
 //! and minimises the AIR loss: -w_cls log p[a*] + 1/2 sum_t of the masked
 //! squared error of mode a*. AdamW with linear warm-up and cosine decay.
-//! A run folder holds the config, a JSONL log, a PNG of the loss curves,
-//! the checkpoint (resumable) and the exported ONNX model.
+//! The step runs on the devices of `device` (`crate::device`; several
+//! train data parallel, `crate::parallel`). A run folder holds the config,
+//! a JSONL log, a PNG of the loss curves, the checkpoint (resumable, on any
+//! device) and the exported ONNX model.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use air2_core::anchors::{AnchorSet, K};
 use air2_core::contract::{METADATA_KEY, ModelKind, ModelMetadata};
 use air2_core::features::FEATURE_LEN;
-use air2_core::raster::unit;
 use air2_core::scene::{AgentType, FUTURE_STEPS};
 
-use crate::examples::Shard;
+use crate::data::{Columns, Source, Unit, UnitKind};
+use crate::examples::ShardKind;
 use crate::model::{AirNet, AirOutput, BackboneKind, Constants};
+use crate::parallel::Devices;
 
 /// One run's configuration (TOML), saved into the run folder.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Marginal shard folders.
+    /// Marginal shard folders (from `air2-train examples`), read as a stream.
+    #[serde(default)]
     pub shards: Vec<PathBuf>,
+    /// Or WOMD TFRecord files, rasterized while training.
+    #[serde(default)]
+    pub scenarios: Vec<PathBuf>,
+    /// `flex` (CPU), `vulkan:N`, ...; several, comma-separated, train data
+    /// parallel (`crate::device`).
+    #[serde(default = "default_device")]
+    pub device: String,
+    /// Batches read ahead of the step.
+    #[serde(default = "default_prefetch")]
+    pub prefetch: usize,
+    /// Examples held for shuffling when reading `scenarios`.
+    #[serde(default = "default_shuffle_buffer")]
+    pub shuffle_buffer: usize,
     /// Anchors JSON from `air2-train anchors`.
     pub anchors: PathBuf,
     /// Run folder.
@@ -75,6 +92,15 @@ impl TrainConfig {
 
 fn default_name() -> String {
     "air2-air".into()
+}
+pub(crate) fn default_device() -> String {
+    crate::device::DEFAULT.into()
+}
+pub(crate) fn default_prefetch() -> usize {
+    2
+}
+pub(crate) fn default_shuffle_buffer() -> usize {
+    256
 }
 pub(crate) fn default_version() -> String {
     "0".into()
@@ -131,14 +157,6 @@ pub fn init_model(device: &Device, seed: u64, backbone: BackboneKind) -> AirNet 
     m
 }
 
-/// One training row: which shard, which row, its target anchor.
-#[derive(Clone, Copy)]
-struct Row {
-    shard: usize,
-    row: usize,
-    anchor: usize,
-}
-
 /// A batch as tensors.
 pub struct Batch {
     pub image: Tensor<4>,
@@ -149,32 +167,19 @@ pub struct Batch {
     pub valid: Tensor<2>,
 }
 
-fn batch(shards: &[Shard], rows: &[Row], device: &Device) -> Batch {
-    let n = rows.len();
-    let raster = &shards[0].meta.raster;
+/// The tensors of `units` (one row each) on `device`.
+pub fn batch(units: &[&Unit], raster: &air2_core::raster::RasterConfig, device: &Device) -> Batch {
+    let n = units.len();
     let (h, w) = (raster.height as usize, raster.width as usize);
-    let mut image = Vec::with_capacity(n * 3 * h * w);
-    let mut features = Vec::with_capacity(n * FEATURE_LEN);
-    let mut agent_type = vec![0f32; n * 3];
-    let mut anchor = Vec::with_capacity(n);
-    let mut future = Vec::with_capacity(n * FUTURE_STEPS * 2);
-    let mut valid = Vec::with_capacity(n * FUTURE_STEPS);
-    for (i, r) in rows.iter().enumerate() {
-        let s = &shards[r.shard];
-        image.extend(s.image(r.row).iter().map(|&b| unit(b)));
-        features.extend(s.features(r.row));
-        agent_type[i * 3 + s.agent_type(r.row)] = 1.0;
-        anchor.push(r.anchor as i64);
-        future.extend(s.future(r.row));
-        valid.extend(s.valid(r.row).into_iter().map(|v| if v { 1.0f32 } else { 0.0 }));
-    }
+    let c = Columns::of(units.iter().map(|u| &u.rows[0]), 0);
+    let anchor: Vec<i64> = units.iter().map(|u| u.anchors[0] as i64).collect();
     Batch {
-        image: Tensor::from_data(TensorData::new(image, [n, 3, h, w]), device),
-        features: Tensor::from_data(TensorData::new(features, [n, FEATURE_LEN]), device),
-        agent_type: Tensor::from_data(TensorData::new(agent_type, [n, 3]), device),
+        image: Tensor::from_data(TensorData::new(c.image, [n, 3, h, w]), device),
+        features: Tensor::from_data(TensorData::new(c.features, [n, FEATURE_LEN]), device),
+        agent_type: Tensor::from_data(TensorData::new(c.agent_type, [n, 3]), device),
         anchor: Tensor::from_data(TensorData::new(anchor, [n]), device),
-        future: Tensor::from_data(TensorData::new(future, [n, FUTURE_STEPS, 2]), device),
-        valid: Tensor::from_data(TensorData::new(valid, [n, FUTURE_STEPS]), device),
+        future: Tensor::from_data(TensorData::new(c.future, [n, FUTURE_STEPS, 2]), device),
+        valid: Tensor::from_data(TensorData::new(c.valid, [n, FUTURE_STEPS]), device),
     }
 }
 
@@ -210,6 +215,9 @@ pub struct RunState {
 /// Trains (or resumes) a run; returns the exported model's path.
 pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     let backbone = cfg.backbone_kind()?;
+    let devices = Devices::new(crate::device::open_list(&cfg.device)?);
+    let source =
+        crate::data::open(&cfg.shards, &cfg.scenarios, UnitKind::Agent, ShardKind::Marginal, cfg.shuffle_buffer)?;
     let out = &cfg.out;
     std::fs::create_dir_all(out.join("checkpoint"))?;
     std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
@@ -217,67 +225,46 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
         &std::fs::read_to_string(&cfg.anchors).with_context(|| format!("{}", cfg.anchors.display()))?,
     )?;
     let consts = Constants::new(&anchors);
-    let shards: Vec<Shard> = cfg.shards.iter().map(|p| Shard::open(p)).collect::<Result<_, _>>()?;
-    let raster = shards.first().context("no shards")?.meta.raster.clone();
-    if shards.iter().any(|s| s.meta.raster != raster) {
-        bail!("shards were made with different raster configs");
+    if let Source::Shards(set) = &source
+        && set.kind() != ShardKind::Marginal
+    {
+        bail!("train-air needs marginal shards (`examples --kind marginal`), not {:?}", set.kind());
     }
-    // Rows by type, with their ground-truth anchor.
-    let mut by_type: [Vec<Row>; 3] = Default::default();
-    for (si, s) in shards.iter().enumerate() {
-        for r in 0..s.meta.rows {
-            let t = s.agent_type(r);
-            // Assigned in the anchors' own terms: minus the anchor base.
-            let traj = anchors.base.deviation(&s.trajectory(r), &s.features(r));
-            if let Ok(anchor) = anchors.nearest_anchor(AgentType::PREDICTED[t], &traj.points, &traj.valid) {
-                by_type[t].push(Row { shard: si, row: r, anchor });
-            }
-        }
-    }
-    let types: Vec<usize> = (0..3).filter(|&t| !by_type[t].is_empty()).collect();
-    if types.is_empty() {
-        bail!("the shards hold no usable examples");
-    }
+    let raster = source.raster().clone();
+    let source = Arc::new(source);
+    let anchors_arc = Arc::new(anchors.clone());
 
-    let device = Device::flex().autodiff();
-    let model = init_model(&device, cfg.seed, backbone);
+    let model = init_model(devices.main(), cfg.seed, backbone);
     let optim = AdamWConfig::new().with_weight_decay(cfg.weight_decay).init();
     let (mut model, mut optim, start) = resume_from(out, model, optim, resume)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
-    // Advance the sampler as if the skipped steps had run, so a resumed run
-    // sees the batches an uninterrupted one would.
-    let draw = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Row> {
-        (0..cfg.batch_size)
-            .map(|_| {
-                let t = types[rng.random_range(0..types.len())];
-                by_type[t][rng.random_range(0..by_type[t].len())]
-            })
-            .collect()
-    };
-    for _ in 0..start {
-        draw(&mut rng);
-    }
+    let batches =
+        source.clone().prefetch(start..cfg.steps, cfg.batch_size, cfg.seed ^ 0x5eed, cfg.prefetch, anchors_arc);
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("log.jsonl"))?;
     let bar = progress(cfg.steps as u64, "steps");
     bar.set_position(start as u64);
     let started = Instant::now();
+    tracing::info!(device = %cfg.device, replicas = devices.len(), start, "training AIR");
     for step in start..cfg.steps {
         let t0 = Instant::now();
-        let rows = draw(&mut rng);
-        let b = batch(&shards, &rows, &device);
-        let out_t = model.forward(b.image.clone(), b.features.clone(), b.agent_type.clone(), &consts);
-        let (loss, cls, reg) = air_loss(&out_t, &b, cfg.w_cls);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let host = batches.next()?;
+        let waited = t0.elapsed().as_secs_f64();
+        debug_assert_eq!(host.step, step);
+        let (grads, v) = crate::parallel::gradients(&model, &devices, &host.units, |m: &AirNet, units, device| {
+            let b = batch(units, &raster, device);
+            let out_t = m.forward(b.image.clone(), b.features.clone(), b.agent_type.clone(), &consts);
+            let (loss, cls, reg) = air_loss(&out_t, &b, cfg.w_cls);
+            vec![loss, cls, reg]
+        });
         let lr = learning_rate(cfg.learning_rate, cfg.warmup_steps, cfg.steps, step);
         model = optim.step(lr, model, grads);
-        let (l, c, r) = (loss.into_scalar::<f32>(), cls.into_scalar::<f32>(), reg.into_scalar::<f32>());
+        let (l, c, r) = (v[0], v[1], v[2]);
         if !l.is_finite() {
             bail!("loss is {l} at step {step}");
         }
         writeln!(
             log,
             "{}",
-            serde_json::json!({"step": step, "loss": l, "cls": c, "reg": r, "lr": lr, "seconds": t0.elapsed().as_secs_f64()})
+            serde_json::json!({"step": step, "loss": l, "cls": c, "reg": r, "lr": lr, "seconds": t0.elapsed().as_secs_f64(), "data_wait_seconds": waited, "peak_rss_bytes": peak_rss_bytes()})
         )?;
         bar.inc(1);
         bar.set_message(format!("loss {l:.2} (cls {c:.3}, reg {r:.2})"));
@@ -285,19 +272,30 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
             checkpoint(&model, &optim, out, step + 1)?;
         }
     }
+    drop(batches);
     bar.finish_and_clear();
     tracing::info!(steps = cfg.steps - start, seconds = started.elapsed().as_secs_f64(), "trained");
     crate::plot::loss_curves(&out.join("log.jsonl"), &out.join("loss.png"))?;
     let valid = model.valid();
     let path = out.join("air.onnx");
     export(cfg, &valid, &anchors, &raster, &path)?;
-    // Every export is checked: ONNX Runtime must compute what burn does.
-    let diff = verify_export(&valid, &anchors, &std::fs::read(&path)?, &shards[0])?;
-    tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime on the first shard rows");
+    // Every export is checked: ONNX Runtime must compute what burn does, on
+    // the device it trained on.
+    let units = crate::data::first_units(&source, 4, &anchors, UnitKind::Agent)?;
+    let diff = verify_export(&valid, &anchors, &std::fs::read(&path)?, &units, &raster, &devices.inner[0])?;
+    tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime on the first examples");
     if diff > 1e-4 {
         bail!("exported model differs from burn by {diff} (> 1e-4)");
     }
     Ok(path)
+}
+
+/// The most memory this process has held resident so far (Linux's VmHWM),
+/// logged every step so a run's memory can be watched and compared.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb = status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim();
+    kb.parse::<u64>().ok().map(|k| k * 1024)
 }
 
 /// A progress bar with rate and ETA, counting `unit`.
@@ -324,18 +322,51 @@ pub fn resume_from<M: Module>(
     }
     let state: RunState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)?;
     let model = model
-        .try_load_file(out.join("checkpoint/model.bpk"))
+        .try_load_file(checkpoint_file(out, "model")?)
         .map_err(|e| anyhow::anyhow!("loading the checkpoint: {e:?}"))?;
-    let optim = optim.load(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+    let optim = optim.load(checkpoint_file(out, "optim")?).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
     tracing::info!(step = state.step, "resumed");
     Ok((model, optim, state.step))
 }
 
+/// Saves a checkpoint so that a crash at any moment (a preempted pod) leaves
+/// the last complete one: the files carry the step in their names, and
+/// `state.json`, renamed into place last, says which step is complete. Older
+/// steps' files are removed after.
 pub fn checkpoint<M: Module>(model: &M, optim: &ModuleOptimizer, out: &Path, step: usize) -> anyhow::Result<()> {
-    model.clone().save_file(out.join("checkpoint/model.bpk")).map_err(|e| anyhow::anyhow!("saving model: {e:?}"))?;
-    optim.save(out.join("checkpoint/optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimizer: {e:?}"))?;
-    std::fs::write(out.join("checkpoint/state.json"), serde_json::to_string(&RunState { step })?)?;
+    let dir = out.join("checkpoint");
+    let previous =
+        std::fs::read_to_string(dir.join("state.json")).ok().and_then(|s| serde_json::from_str::<RunState>(&s).ok());
+    model
+        .clone()
+        .save_file(dir.join(format!("model-{step}.bpk")))
+        .map_err(|e| anyhow::anyhow!("saving model: {e:?}"))?;
+    optim.save(dir.join(format!("optim-{step}.bpk"))).map_err(|e| anyhow::anyhow!("saving optimizer: {e:?}"))?;
+    let tmp = dir.join("state.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string(&RunState { step })?)?;
+    std::fs::File::open(&tmp)?.sync_all()?;
+    std::fs::rename(&tmp, dir.join("state.json"))?;
+    for what in ["model", "optim"] {
+        let old = match &previous {
+            Some(p) if p.step != step => dir.join(format!("{what}-{}.bpk", p.step)),
+            // Checkpoints from before step-numbered files.
+            _ => dir.join(format!("{what}.bpk")),
+        };
+        let _ = std::fs::remove_file(old);
+    }
     Ok(())
+}
+
+/// The `what` ("model" or "optim") file of the run folder's last complete
+/// checkpoint (see `checkpoint`); runs saved before step-numbered files
+/// have `model.bpk`.
+pub fn checkpoint_file(run: &Path, what: &str) -> anyhow::Result<PathBuf> {
+    let dir = run.join("checkpoint");
+    let state: RunState = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("state.json")).with_context(|| format!("{}/state.json", dir.display()))?,
+    )?;
+    let numbered = dir.join(format!("{what}-{}.bpk", state.step));
+    Ok(if numbered.is_file() { numbered } else { dir.join(format!("{what}.bpk")) })
 }
 
 /// Writes the inference model as ONNX with its contract metadata.
@@ -350,6 +381,7 @@ pub fn export(
     meta.training = serde_json::json!({
         "config": cfg,
         "shards": cfg.shards.iter().map(|s| s.display().to_string()).collect::<Vec<_>>(),
+        "scenarios": cfg.scenarios.iter().map(|s| s.display().to_string()).collect::<Vec<_>>(),
         "anchors_per_type": AgentType::PREDICTED.map(|t| anchors.get(t).map_or(0, |h| h.count())),
         "num_anchors": K,
     });
@@ -364,22 +396,28 @@ pub fn export(
     Ok(())
 }
 
-/// The largest difference between burn's and ONNX Runtime's outputs (real
-/// anchors' logits and all trajectories) on the first rows of `shard`.
-pub fn verify_export(model: &AirNet, anchors: &AnchorSet, onnx: &[u8], shard: &Shard) -> anyhow::Result<f32> {
+/// The largest difference between burn's outputs on `device` and ONNX
+/// Runtime's (real anchors' logits and all trajectories) on `units`.
+pub fn verify_export(
+    model: &AirNet,
+    anchors: &AnchorSet,
+    onnx: &[u8],
+    units: &[Unit],
+    raster: &air2_core::raster::RasterConfig,
+    device: &Device,
+) -> anyhow::Result<f32> {
     use ort::value::Tensor as OrtTensor;
-    let device = Device::flex();
-    let rows: Vec<Row> = (0..shard.meta.rows.min(4)).map(|row| Row { shard: 0, row, anchor: 0 }).collect();
-    if rows.is_empty() {
+    if units.is_empty() {
         return Ok(0.0);
     }
-    let b = batch(std::slice::from_ref(shard), &rows, &device);
+    let refs: Vec<&Unit> = units.iter().collect();
+    let b = batch(&refs, raster, device);
     let consts = Constants::new(anchors);
     let out = model.forward(b.image.clone(), b.features.clone(), b.agent_type.clone(), &consts);
     let (burn_logits, burn_traj) = (crate::model::tensor_vec(out.logits), crate::model::tensor_vec(out.trajectories));
     let mut session = air2::runtime::session_from_memory(onnx, &air2::runtime::SessionOptions::default())?;
-    let n = rows.len();
-    let (h, w) = (shard.meta.raster.height as usize, shard.meta.raster.width as usize);
+    let n = units.len();
+    let (h, w) = (raster.height as usize, raster.width as usize);
     let err = |e: ort::Error| anyhow::anyhow!("ONNX Runtime: {e}");
     let outputs = session
         .run(ort::inputs![
@@ -391,8 +429,8 @@ pub fn verify_export(model: &AirNet, anchors: &AnchorSet, onnx: &[u8], shard: &S
     let (_, ort_logits) = outputs[air2_core::contract::io::LOGITS].try_extract_tensor::<f32>().map_err(err)?;
     let (_, ort_traj) = outputs[air2_core::contract::io::TRAJECTORIES].try_extract_tensor::<f32>().map_err(err)?;
     let mut worst = 0f32;
-    for (i, r) in rows.iter().enumerate() {
-        let count = anchors.get(AgentType::PREDICTED[shard.agent_type(r.row)]).map_or(0, |h| h.count());
+    for (i, u) in units.iter().enumerate() {
+        let count = anchors.get(AgentType::PREDICTED[u.rows[0].agent_type as usize]).map_or(0, |h| h.count());
         for k in 0..count {
             worst = worst.max((burn_logits[i * K + k] - ort_logits[i * K + k]).abs());
         }
@@ -407,12 +445,12 @@ pub fn verify_export(model: &AirNet, anchors: &AnchorSet, onnx: &[u8], shard: &S
 pub fn export_run(run: &Path, path: &Path) -> anyhow::Result<()> {
     let cfg: TrainConfig = toml::from_str(&std::fs::read_to_string(run.join("config.toml"))?)?;
     let anchors: AnchorSet = serde_json::from_str(&std::fs::read_to_string(&cfg.anchors)?)?;
-    let shard = Shard::open(cfg.shards.first().context("no shards in config")?)?;
+    let source = crate::data::open(&cfg.shards, &cfg.scenarios, UnitKind::Agent, ShardKind::Marginal, 1)?;
     let device = Device::flex();
     let model = init_model(&device, cfg.seed, cfg.backbone_kind()?)
-        .try_load_file(run.join("checkpoint/model.bpk"))
-        .map_err(|e| anyhow::anyhow!("loading {}: {e:?}", run.join("checkpoint/model.bpk").display()))?;
-    export(&cfg, &model, &anchors, &shard.meta.raster, path)
+        .try_load_file(checkpoint_file(run, "model")?)
+        .map_err(|e| anyhow::anyhow!("loading the checkpoint of {}: {e:?}", run.display()))?;
+    export(&cfg, &model, &anchors, source.raster(), path)
 }
 
 #[cfg(test)]
