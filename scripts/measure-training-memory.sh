@@ -14,6 +14,7 @@ SCENES=${SCENES:-2000}
 PARTS=${PARTS:-100}
 STEPS=${STEPS:-20}
 WORK=${WORK:-$(mktemp -d)}
+mkdir -p "$WORK"
 cargo build --release -q -p air2-train
 T=target/release/air2-train
 per=$((SCENES / PARTS))

@@ -131,7 +131,7 @@ impl ShardSet {
                     dir.display()
                 );
             }
-            if unit == UnitKind::Pair && meta.rows % 2 != 0 {
+            if unit == UnitKind::Pair && !meta.rows.is_multiple_of(2) {
                 bail!("{}: an interaction shard holds pairs, but it has {} rows", dir.display(), meta.rows);
             }
             let types = std::fs::read(dir.join("agent_type.u8"))?;

@@ -49,6 +49,7 @@ pub enum DeviceError {
     Unknown(String),
     #[error("device: empty list (expected e.g. `flex` or `vulkan:0,vulkan:1`)")]
     Empty,
+    #[cfg_attr(feature = "vulkan", allow(dead_code))]
     #[error(
         "device `{0}`: this air2-train was built without Vulkan; rebuild with `cargo build --release -p air2-train --features vulkan`"
     )]

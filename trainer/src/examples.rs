@@ -344,9 +344,10 @@ pub fn write_shard(
     Ok((meta, tally))
 }
 
-/// A shard opened for reading, its arrays memory-mapped.
-// Images, features and pair columns are read by the training loop, which is
-// not in yet; `anchors` reads the futures.
+/// A shard opened for reading, its arrays memory-mapped: `anchors` reads
+/// every row's future here. Training streams shards instead
+/// (`crate::data::ShardSet`), reading only the rows it draws.
+// Not every column accessor has a caller outside the tests.
 #[allow(dead_code)]
 pub struct Shard {
     pub meta: ShardMeta,

@@ -19,9 +19,12 @@ fn ci() -> bool {
     std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
 }
 
-/// lavapipe, or `None` (skip) where there is no Vulkan device outside CI.
+/// lavapipe (or the device `AIR2_TEST_VULKAN_DEVICE` names, e.g. `vulkan:0`
+/// to run these checks on a real GPU), or `None` (skip) where there is no
+/// such device outside CI.
 fn lavapipe() -> Option<Device> {
-    match DeviceSpec::parse("vulkan:cpu").unwrap().open() {
+    let spec = std::env::var("AIR2_TEST_VULKAN_DEVICE").unwrap_or_else(|_| "vulkan:cpu".into());
+    match DeviceSpec::parse(&spec).unwrap().open() {
         Ok(d) => Some(d),
         Err(e) if ci() => panic!("CI is set but there is no Vulkan CPU device ({e}): install mesa-vulkan-drivers"),
         Err(e) => {
