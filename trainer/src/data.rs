@@ -31,7 +31,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use air2_core::anchors::{AnchorSet, MaskedTrajectory};
-use air2_core::features::{FEATURE_LEN, FeatureLayout};
+use air2_core::features::FEATURE_LEN;
 use air2_core::raster::{RasterConfig, Rasterizer};
 use air2_core::scene::{AgentType, FUTURE_STEPS};
 
@@ -52,6 +52,25 @@ impl UnitKind {
             Self::Agent => 1,
             Self::Pair => 2,
         }
+    }
+
+    /// The examples a scene gives for this unit (`examples --kind`), when
+    /// scenes are rasterized while training.
+    pub fn scene_kind(self) -> ShardKind {
+        match self {
+            Self::Agent => ShardKind::Marginal,
+            Self::Pair => ShardKind::InteractionGreen,
+        }
+    }
+
+    /// `rows` grouped into units, in order (a short tail is dropped).
+    pub fn group(self, rows: Vec<Example>) -> Vec<Vec<Example>> {
+        let mut rows = rows.into_iter();
+        std::iter::from_fn(|| {
+            let unit: Vec<Example> = rows.by_ref().take(self.rows()).collect();
+            (unit.len() == self.rows()).then_some(unit)
+        })
+        .collect()
     }
 
     /// The sampling class of a unit from its rows' agent types.
@@ -83,19 +102,13 @@ pub fn assign_anchors(anchors: &AnchorSet, rows: &[Example]) -> Option<Vec<usize
 /// rows all lack an anchor would otherwise loop for ever.
 const DRAW_TRIES: usize = 1000;
 
-/// One shard, as little as sampling needs: no rows are kept.
-struct ShardIndex {
-    dir: PathBuf,
-    /// Units per class.
-    counts: [usize; 3],
-}
-
 /// A set of shard folders opened for streaming.
 pub struct ShardSet {
     unit: UnitKind,
     /// Each shard's metadata, without its list of source files.
     pub metas: Vec<ShardMeta>,
-    shards: Vec<ShardIndex>,
+    /// Each shard's folder: no rows are kept.
+    dirs: Vec<PathBuf>,
     /// Per class: cumulative unit counts over shards, for weighted choice.
     cumulative: [Vec<usize>; 3],
 }
@@ -106,22 +119,9 @@ impl ShardSet {
     /// not kept). All shards must share the raster config and kind.
     pub fn open(dirs: &[PathBuf], unit: UnitKind) -> anyhow::Result<Self> {
         let mut metas: Vec<ShardMeta> = Vec::with_capacity(dirs.len());
-        let mut shards = Vec::with_capacity(dirs.len());
+        let mut cumulative: [Vec<usize>; 3] = Default::default();
         for dir in dirs {
-            let mut meta: ShardMeta = serde_json::from_str(
-                &std::fs::read_to_string(dir.join("meta.json"))
-                    .with_context(|| format!("{}/meta.json", dir.display()))?,
-            )
-            .with_context(|| format!("{}/meta.json", dir.display()))?;
-            if meta.features != FeatureLayout::current() {
-                bail!("{}: made with another feature layout", dir.display());
-            }
-            for (name, row) in columns(&meta.raster) {
-                let len = std::fs::metadata(dir.join(name)).with_context(|| format!("{}/{name}", dir.display()))?.len();
-                if len != (row * meta.rows) as u64 {
-                    bail!("{}/{name}: {len} bytes, expected {} rows of {row}", dir.display(), meta.rows);
-                }
-            }
+            let mut meta = ShardMeta::open(dir)?;
             if let Some(first) = metas.first()
                 && (first.raster != meta.raster || first.kind != meta.kind)
             {
@@ -144,21 +144,14 @@ impl ShardSet {
             }
             meta.sources = Vec::new();
             metas.push(meta);
-            shards.push(ShardIndex { dir: dir.clone(), counts });
+            for (c, sums) in cumulative.iter_mut().enumerate() {
+                sums.push(sums.last().copied().unwrap_or(0) + counts[c]);
+            }
         }
-        if shards.is_empty() {
+        if metas.is_empty() {
             bail!("no shards");
         }
-        let cumulative = std::array::from_fn(|c| {
-            shards
-                .iter()
-                .scan(0, |acc, s| {
-                    *acc += s.counts[c];
-                    Some(*acc)
-                })
-                .collect()
-        });
-        Ok(Self { unit, metas, shards, cumulative })
+        Ok(Self { unit, metas, dirs: dirs.to_vec(), cumulative })
     }
 
     pub fn raster(&self) -> &RasterConfig {
@@ -175,7 +168,7 @@ impl ShardSet {
 
     /// Rows `first..first + n` of shard `s`.
     fn read_rows(&self, s: usize, first: usize, n: usize) -> anyhow::Result<Vec<Example>> {
-        let dir = &self.shards[s].dir;
+        let dir = &self.dirs[s];
         let cols = columns(self.raster());
         let mut bytes: Vec<Vec<u8>> = Vec::with_capacity(cols.len());
         for (name, size) in cols {
@@ -209,7 +202,7 @@ impl ShardSet {
     /// The `k`-th unit of class `c` in shard `s`: its first row. Scans the
     /// shard's type column (one byte per row, read and dropped).
     fn find_unit(&self, s: usize, c: usize, k: usize) -> anyhow::Result<usize> {
-        let dir = &self.shards[s].dir;
+        let dir = &self.dirs[s];
         let types = std::fs::read(dir.join("agent_type.u8")).with_context(|| format!("{}", dir.display()))?;
         let per = self.unit.rows();
         types
@@ -243,14 +236,11 @@ impl ShardSet {
     pub fn first_units(&self, n: usize, anchors: &AnchorSet) -> anyhow::Result<Vec<Unit>> {
         let per = self.unit.rows();
         let count = (self.metas[0].rows / per).min(n);
-        let rows = self.read_rows(0, 0, count * per)?;
-        let mut it = rows.into_iter();
-        Ok((0..count)
-            .map(|_| {
-                let rows: Vec<Example> = it.by_ref().take(per).collect();
-                let anchors = assign_anchors(anchors, &rows).unwrap_or_else(|| vec![0; per]);
-                Unit { rows, anchors }
-            })
+        Ok(self
+            .unit
+            .group(self.read_rows(0, 0, count * per)?)
+            .into_iter()
+            .map(|rows| Unit { anchors: assign_anchors(anchors, &rows).unwrap_or_else(|| vec![0; per]), rows })
             .collect())
     }
 }
@@ -258,7 +248,7 @@ impl ShardSet {
 /// WOMD TFRecord files rasterized while training.
 pub struct SceneStream {
     files: Vec<PathBuf>,
-    kind: ShardKind,
+    unit: UnitKind,
     raster: RasterConfig,
     /// Units held for shuffling (the memory bound, with `GROUP`).
     buffer: usize,
@@ -268,10 +258,9 @@ pub struct SceneStream {
 const GROUP: usize = 16;
 
 impl SceneStream {
-    pub fn new(files: Vec<PathBuf>, kind: ShardKind, raster: RasterConfig, buffer: usize) -> anyhow::Result<Self> {
-        if kind == ShardKind::InteractionRerasterized {
-            bail!("re-rasterized examples need an AIR model's predictions: make shards with `examples --air`");
-        }
+    /// Re-rasterized pairs need an AIR model's predictions, so a stream of
+    /// pairs draws green partners (`UnitKind::scene_kind`).
+    pub fn new(files: Vec<PathBuf>, unit: UnitKind, raster: RasterConfig, buffer: usize) -> anyhow::Result<Self> {
         if files.is_empty() {
             bail!("no scenario files");
         }
@@ -280,7 +269,7 @@ impl SceneStream {
                 bail!("{}: not a file", f.display());
             }
         }
-        Ok(Self { files, kind, raster, buffer: buffer.max(1) })
+        Ok(Self { files, unit, raster, buffer: buffer.max(1) })
     }
 }
 
@@ -353,7 +342,7 @@ impl<'a> SceneReader<'a> {
         use rayon::prelude::*;
         while self.held() < self.stream.buffer {
             let records = self.next_records()?;
-            let (r, kind) = (&self.rasterizer, self.stream.kind);
+            let (r, unit) = (&self.rasterizer, self.stream.unit);
             let per_scene: Vec<Vec<Unit>> = records
                 .par_iter()
                 .map(|rec| {
@@ -361,26 +350,17 @@ impl<'a> SceneReader<'a> {
                     else {
                         return Vec::new();
                     };
-                    let Ok(se) = scene_examples(r, &scene, kind, None) else { return Vec::new() };
-                    let per = if kind == ShardKind::Marginal { 1 } else { 2 };
-                    let mut rows = se.examples.into_iter();
-                    let mut units = Vec::new();
-                    loop {
-                        let unit: Vec<Example> = rows.by_ref().take(per).collect();
-                        if unit.len() < per {
-                            break units;
-                        }
-                        if let Some(a) = assign_anchors(anchors, &unit) {
-                            units.push(Unit { rows: unit, anchors: a });
-                        }
-                    }
+                    let Ok(se) = scene_examples(r, &scene, unit.scene_kind(), None) else { return Vec::new() };
+                    unit.group(se.examples)
+                        .into_iter()
+                        .filter_map(|rows| Some(Unit { anchors: assign_anchors(anchors, &rows)?, rows }))
+                        .collect()
                 })
                 .collect();
             for u in per_scene.into_iter().flatten() {
                 self.passed_units += 1;
                 let types: Vec<u8> = u.rows.iter().map(|e| e.agent_type).collect();
-                self.pool[if kind == ShardKind::Marginal { UnitKind::Agent } else { UnitKind::Pair }.class(&types)]
-                    .push(u);
+                self.pool[unit.class(&types)].push(u);
             }
         }
         Ok(())
@@ -531,19 +511,20 @@ impl Columns {
     }
 }
 
+/// The raster config of a run's examples: the first shard's, or with no
+/// shards (scenes rasterized while training) the library's default.
+pub fn raster_of(shards: &[PathBuf]) -> anyhow::Result<RasterConfig> {
+    Ok(match shards.first() {
+        Some(dir) => ShardMeta::open(dir)?.raster,
+        None => RasterConfig::default(),
+    })
+}
+
 /// The source a config names: shard folders or scenario files, not both.
-pub fn open(
-    shards: &[PathBuf],
-    scenarios: &[PathBuf],
-    unit: UnitKind,
-    scene_kind: ShardKind,
-    buffer: usize,
-) -> anyhow::Result<Source> {
+pub fn open(shards: &[PathBuf], scenarios: &[PathBuf], unit: UnitKind, buffer: usize) -> anyhow::Result<Source> {
     match (shards.is_empty(), scenarios.is_empty()) {
         (false, true) => Ok(Source::Shards(ShardSet::open(shards, unit)?)),
-        (true, false) => {
-            Ok(Source::Scenes(SceneStream::new(scenarios.to_vec(), scene_kind, RasterConfig::default(), buffer)?))
-        }
+        (true, false) => Ok(Source::Scenes(SceneStream::new(scenarios.to_vec(), unit, raster_of(shards)?, buffer)?)),
         (false, false) => bail!("give `shards` or `scenarios`, not both"),
         (true, true) => bail!(
             "no training data: give `shards` (folders from `air2-train examples`) or `scenarios` (TFRecord files)"
@@ -552,11 +533,10 @@ pub fn open(
 }
 
 /// The first units a source gives, for checking an export.
-pub fn first_units(source: &Source, n: usize, anchors: &AnchorSet, unit: UnitKind) -> anyhow::Result<Vec<Unit>> {
+pub fn first_units(source: &Source, n: usize, anchors: &AnchorSet) -> anyhow::Result<Vec<Unit>> {
     match source {
         Source::Shards(set) => set.first_units(n, anchors),
         Source::Scenes(stream) => {
-            let _ = unit;
             let mut reader = SceneReader::new(stream, 0)?;
             let mut rng = ChaCha8Rng::seed_from_u64(0);
             (0..n).map(|_| reader.draw(anchors, &mut rng)).collect()

@@ -61,6 +61,26 @@ pub struct ShardMeta {
 }
 
 impl ShardMeta {
+    /// Reads a shard folder's `meta.json` and checks what every reader
+    /// relies on: the feature layout is the library's, and each column file
+    /// holds `rows` rows.
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+        let meta: ShardMeta = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}/meta.json", dir.display()))?,
+        )
+        .with_context(|| format!("{}/meta.json", dir.display()))?;
+        if meta.features != FeatureLayout::current() {
+            bail!("{}: made with another feature layout", dir.display());
+        }
+        for (name, row) in columns(&meta.raster) {
+            let len = std::fs::metadata(dir.join(name)).with_context(|| format!("{}/{name}", dir.display()))?.len();
+            if len != (row * meta.rows) as u64 {
+                bail!("{}/{name}: {len} bytes, expected {} rows of {row}", dir.display(), meta.rows);
+            }
+        }
+        Ok(meta)
+    }
+
     /// The AIR model that drew this shard's partners, if it is recorded
     /// in full.
     pub fn air_identity(&self) -> Option<AirIdentity> {
@@ -357,22 +377,14 @@ pub struct Shard {
 #[allow(dead_code)]
 impl Shard {
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
-        let meta: ShardMeta = serde_json::from_str(
-            &std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}/meta.json", dir.display()))?,
-        )?;
-        if meta.features != FeatureLayout::current() {
-            bail!("{}: made with another feature layout", dir.display());
-        }
+        let meta = ShardMeta::open(dir)?;
         let mut maps = Vec::new();
-        for (name, row) in columns(&meta.raster) {
+        for (name, _) in columns(&meta.raster) {
             let f = File::open(dir.join(name)).with_context(|| format!("{}/{name}", dir.display()))?;
             // SAFETY: shards are written once and only read afterwards; a
             // concurrent writer would be a misuse we cannot guard against.
-            let map = unsafe { memmap2::Mmap::map(&f)? };
-            if map.len() != row * meta.rows {
-                bail!("{}/{name}: {} bytes, expected {} rows of {row}", dir.display(), map.len(), meta.rows);
-            }
-            maps.push(map);
+            // `ShardMeta::open` checked each file's length.
+            maps.push(unsafe { memmap2::Mmap::map(&f)? });
         }
         Ok(Self { meta, maps })
     }

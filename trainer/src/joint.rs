@@ -292,13 +292,7 @@ pub fn pair_batch(pairs: &[&Unit], raster: &air2_core::raster::RasterConfig, dev
 /// Trains (or resumes) an AIR² run; returns the exported model's path.
 pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     let devices = crate::parallel::Devices::new(crate::device::open_list(&cfg.device)?);
-    let source = crate::data::open(
-        &cfg.shards,
-        &cfg.scenarios,
-        UnitKind::Pair,
-        ShardKind::InteractionGreen,
-        cfg.shuffle_buffer,
-    )?;
+    let source = crate::data::open(&cfg.shards, &cfg.scenarios, UnitKind::Pair, cfg.shuffle_buffer)?;
     let out = &cfg.out;
     std::fs::create_dir_all(out.join("checkpoint"))?;
     std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
@@ -389,7 +383,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
     let valid = model.valid();
     let path = out.join("air2.onnx");
     export(cfg, &valid, &anchors, &raster, raster_mode, partner_air.as_ref(), &path)?;
-    let first = crate::data::first_units(&source, 2, &anchors, UnitKind::Pair)?;
+    let first = crate::data::first_units(&source, 2, &anchors)?;
     let diff = verify_export(&valid, &consts, &std::fs::read(&path)?, &first, &raster, &devices.inner[0])?;
     tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime joint logits on the first pairs");
     if diff > 1e-4 {

@@ -495,26 +495,10 @@ pub fn onnx_select(g: &mut GraphBuilder, onehot: &str, outs: &[String]) -> Strin
 #[cfg(test)]
 mod tests {
     use super::*;
-    use air2_core::anchors::TypeAnchors;
+    use crate::testkit::anchor_set;
     use burn::optim::{AdamWConfig, GradientsParams};
     use burn::tensor::Distribution;
     use ort::value::Tensor as OrtTensor;
-
-    fn anchor_set() -> AnchorSet {
-        let head = |n: usize| {
-            TypeAnchors::new(
-                (0..n)
-                    .map(|k| {
-                        std::array::from_fn(|t| {
-                            [(t + 1) as f32 * 0.1 * (k + 1) as f32, (k as f32 - 2.0) * 0.02 * t as f32]
-                        })
-                    })
-                    .collect(),
-            )
-            .unwrap()
-        };
-        AnchorSet { vehicle: head(32), pedestrian: head(8), cyclist: head(30), base: Default::default() }
-    }
 
     fn max_diff(a: &[f32], b: &[f32]) -> f32 {
         assert_eq!(a.len(), b.len());

@@ -6,7 +6,7 @@ use air2_core::anchors::{AnchorSet, TypeAnchors};
 use air2_core::raster::{RasterConfig, Rasterizer};
 
 use crate::data::{Unit, UnitKind, assign_anchors};
-use crate::examples::{ShardKind, scene_examples};
+use crate::examples::scene_examples;
 
 /// Anchors fanning out ahead of the agent: 32 vehicle, 8 pedestrian, 30 cyclist.
 pub fn anchor_set() -> AnchorSet {
@@ -27,22 +27,15 @@ pub fn anchor_set() -> AnchorSet {
 pub fn fixture_units(unit: UnitKind, n: usize) -> Vec<Unit> {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures/intersections.tfrecord");
     let r = Rasterizer::new(RasterConfig::default()).unwrap();
-    let kind = match unit {
-        UnitKind::Agent => ShardKind::Marginal,
-        UnitKind::Pair => ShardKind::InteractionGreen,
-    };
-    let per = if unit == UnitKind::Agent { 1 } else { 2 };
     let anchors = anchor_set();
     let mut units = Vec::new();
     for scenario in air2_core::tfrecord::read_scenarios(path).unwrap() {
         let scene = air2_core::scene::Scene::from_womd(&scenario, &Default::default(), "s").unwrap();
-        let mut rows = scene_examples(&r, &scene, kind, None).unwrap().examples.into_iter();
-        loop {
-            let rows: Vec<_> = rows.by_ref().take(per).collect();
-            if rows.len() < per || units.len() == n {
-                break;
-            }
-            if let Some(anchors) = assign_anchors(&anchors, &rows) {
+        let examples = scene_examples(&r, &scene, unit.scene_kind(), None).unwrap().examples;
+        for rows in unit.group(examples) {
+            if units.len() < n
+                && let Some(anchors) = assign_anchors(&anchors, &rows)
+            {
                 units.push(Unit { rows, anchors });
             }
         }

@@ -216,8 +216,7 @@ pub struct RunState {
 pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     let backbone = cfg.backbone_kind()?;
     let devices = Devices::new(crate::device::open_list(&cfg.device)?);
-    let source =
-        crate::data::open(&cfg.shards, &cfg.scenarios, UnitKind::Agent, ShardKind::Marginal, cfg.shuffle_buffer)?;
+    let source = crate::data::open(&cfg.shards, &cfg.scenarios, UnitKind::Agent, cfg.shuffle_buffer)?;
     let out = &cfg.out;
     std::fs::create_dir_all(out.join("checkpoint"))?;
     std::fs::write(out.join("config.toml"), toml::to_string_pretty(cfg)?)?;
@@ -281,7 +280,7 @@ pub fn train_air(cfg: &TrainConfig, resume: bool) -> anyhow::Result<PathBuf> {
     export(cfg, &valid, &anchors, &raster, &path)?;
     // Every export is checked: ONNX Runtime must compute what burn does, on
     // the device it trained on.
-    let units = crate::data::first_units(&source, 4, &anchors, UnitKind::Agent)?;
+    let units = crate::data::first_units(&source, 4, &anchors)?;
     let diff = verify_export(&valid, &anchors, &std::fs::read(&path)?, &units, &raster, &devices.inner[0])?;
     tracing::info!(max_abs_diff = diff, "burn vs ONNX Runtime on the first examples");
     if diff > 1e-4 {
@@ -445,12 +444,13 @@ pub fn verify_export(
 pub fn export_run(run: &Path, path: &Path) -> anyhow::Result<()> {
     let cfg: TrainConfig = toml::from_str(&std::fs::read_to_string(run.join("config.toml"))?)?;
     let anchors: AnchorSet = serde_json::from_str(&std::fs::read_to_string(&cfg.anchors)?)?;
-    let source = crate::data::open(&cfg.shards, &cfg.scenarios, UnitKind::Agent, ShardKind::Marginal, 1)?;
+    // Only the raster config is needed: no shard is opened for streaming.
+    let raster = crate::data::raster_of(&cfg.shards)?;
     let device = Device::flex();
     let model = init_model(&device, cfg.seed, cfg.backbone_kind()?)
         .try_load_file(checkpoint_file(run, "model")?)
         .map_err(|e| anyhow::anyhow!("loading the checkpoint of {}: {e:?}", run.display()))?;
-    export(&cfg, &model, &anchors, source.raster(), path)
+    export(&cfg, &model, &anchors, &raster, path)
 }
 
 #[cfg(test)]

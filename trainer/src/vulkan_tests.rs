@@ -15,10 +15,6 @@ use crate::model::{AirNet, BackboneKind, Constants, tensor_vec};
 use crate::testkit::{anchor_set, fixture_units};
 use crate::train::{air_loss, batch, init_model, verify_export};
 
-fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
-}
-
 /// lavapipe (or the device `AIR2_TEST_VULKAN_DEVICE` names, e.g. `vulkan:0`
 /// to run these checks on a real GPU), or `None` (skip) where there is no
 /// such device outside CI.
@@ -26,7 +22,9 @@ fn lavapipe() -> Option<Device> {
     let spec = std::env::var("AIR2_TEST_VULKAN_DEVICE").unwrap_or_else(|_| "vulkan:cpu".into());
     match DeviceSpec::parse(&spec).unwrap().open() {
         Ok(d) => Some(d),
-        Err(e) if ci() => panic!("CI is set but there is no Vulkan CPU device ({e}): install mesa-vulkan-drivers"),
+        Err(e) if air2_core::fixture::under_ci() => {
+            panic!("CI is set but there is no Vulkan CPU device ({e}): install mesa-vulkan-drivers")
+        }
         Err(e) => {
             eprintln!("SKIP: no Vulkan CPU device ({e}); `apt-get install mesa-vulkan-drivers` provides lavapipe");
             None

@@ -184,8 +184,7 @@ fn train_air_on_vulkan_exports_a_model_the_server_loads() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    let ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
-    if !o.status.success() && err.contains("device `vulkan:cpu`") && !ci {
+    if !o.status.success() && err.contains("device `vulkan:cpu`") && !air2_core::fixture::under_ci() {
         eprintln!("SKIP: no Vulkan CPU device (install mesa-vulkan-drivers): {err}");
         return;
     }
