@@ -7,6 +7,8 @@
 //!   model on the request's two rows (re-rasterized mode makes both calls);
 //! - `ort/air_2_images_1_thread`, `ort/air2_2_images_1_thread`: the same on
 //!   one intra-op thread (the narrow sessions of `models.adaptive_width`);
+//! - `ort/air_1_image_x2_parallel`, `ort/air2_1_image_x2_parallel`: each
+//!   image on its own one-thread session, the two calls at once;
 //! - `ort/air2_batch_{4,8,16}`: the AIR² call on 2, 4, 8 pairs at once, for
 //!   the per-image cost of batching;
 //! - `library/joint_predict`: `JointModel::predict` (rasters, both calls,
@@ -40,7 +42,7 @@ fn bench(c: &mut Criterion) {
     let (air_rows, bases) = air_spec.rows(&scene, &pair).unwrap();
     let m = air_spec.decode(&scene, &pair, &air.run(&air_rows).unwrap());
     let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
-    let joint_rows = joint_spec.rows(&scene, pair, Some((&bases, futures))).unwrap();
+    let joint_rows = joint_spec.rows(&scene, pair, Some((bases.clone(), futures))).unwrap();
 
     let mut g = c.benchmark_group("ort");
     g.bench_function("air_2_images", |b| b.iter(|| air.run(&air_rows).unwrap()));
@@ -51,6 +53,29 @@ fn bench(c: &mut Criterion) {
     let (_, mut joint_1) = load_backend(DEFAULT_AIR2, air2_core::contract::ModelKind::Air2, &one).unwrap();
     g.bench_function("air_2_images_1_thread", |b| b.iter(|| air_1.run(&air_rows).unwrap()));
     g.bench_function("air2_2_images_1_thread", |b| b.iter(|| joint_1.run(&joint_rows).unwrap()));
+    // Each image on its own one-thread session, the two calls at once.
+    let (_, mut air_1b) = load_backend(DEFAULT_AIR, air2_core::contract::ModelKind::Air, &one).unwrap();
+    let (_, mut joint_1b) = load_backend(DEFAULT_AIR2, air2_core::contract::ModelKind::Air2, &one).unwrap();
+    let air_halves = [air_rows.row(0), air_rows.row(1)];
+    let joint_halves = [joint_rows.row(0), joint_rows.row(1)];
+    g.bench_function("air_1_image_x2_parallel", |b| {
+        b.iter(|| {
+            std::thread::scope(|s| {
+                let h = s.spawn(|| air_1b.run(&air_halves[1]).unwrap());
+                air_1.run(&air_halves[0]).unwrap();
+                h.join().unwrap();
+            })
+        })
+    });
+    g.bench_function("air2_1_image_x2_parallel", |b| {
+        b.iter(|| {
+            std::thread::scope(|s| {
+                let h = s.spawn(|| joint_1b.run(&joint_halves[1]).unwrap());
+                joint_1.run(&joint_halves[0]).unwrap();
+                h.join().unwrap();
+            })
+        })
+    });
     for pairs in [2usize, 4, 8] {
         let mut rows = Rows::new(joint_rows.height, joint_rows.width);
         for _ in 0..pairs {

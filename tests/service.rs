@@ -472,3 +472,39 @@ async fn a_message_over_the_size_limit_is_refused_and_the_server_serves_on() {
     client.predict_interaction(snapshot_request(snapshot(), vec![1, 2])).await.expect("small requests still served");
     server.stop().await.unwrap();
 }
+
+/// An overloaded client on one connection (a planner's channel) must be
+/// shed, not left to queue inside its own channel for a stream: with the
+/// stream limit above pipeline + queue the calls past them are refused at
+/// once; with it below, none is refused, the failure `Config::warnings`
+/// names at start-up.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_connection_past_the_queue_is_shed_not_held_in_the_client() {
+    let record = womd_records().remove(0);
+    for (streams, want_shed) in [(16u32, true), (4, false)] {
+        let mut cfg = config();
+        cfg.server.max_concurrent_requests = 1;
+        cfg.server.max_queued_requests = 3;
+        cfg.server.max_concurrent_streams = streams;
+        assert_eq!(cfg.warnings().is_empty(), want_shed, "{streams} streams: {:?}", cfg.warnings());
+        let server = start(cfg).await;
+        let client = server.client().await; // one channel: one HTTP/2 connection
+        let (mut ok, mut shed) = (0, 0);
+        for r in wave(&client, &record, 16).await {
+            match r {
+                Ok(_) => ok += 1,
+                Err(s) => {
+                    assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                    shed += 1;
+                }
+            }
+        }
+        if want_shed {
+            // 16 calls at once against 1 running + 3 queued.
+            assert!(shed >= 1 && ok >= 4, "{streams} streams: ok {ok}, shed {shed}");
+        } else {
+            assert_eq!((ok, shed), (16, 0), "{streams} streams: the excess waited in the client, unshed");
+        }
+        server.stop().await.unwrap();
+    }
+}

@@ -175,7 +175,7 @@ impl JointModel {
             (Some(air), RasterMode::Rerasterized) => {
                 let (m, bases) = air.predict_keeping_images(scene, &pair)?;
                 let futures = [&m[0].trajectories[0][..], &m[1].trajectories[0][..]];
-                self.spec.rows(scene, pair, Some((&bases, futures)))?
+                self.spec.rows(scene, pair, Some((bases, futures)))?
             }
             _ => self.spec.rows(scene, pair, None)?,
         };

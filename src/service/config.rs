@@ -121,6 +121,10 @@ pub struct ServerConfig {
     /// memory. 1..=100 000.
     pub max_connections: usize,
     /// HTTP/2 streams (calls) one connection may have open at once.
+    /// Above `max_concurrent_requests + max_queued_requests`, so that one
+    /// connection can overflow the queue and be shed: below it, a client's
+    /// extra calls wait inside the client for a stream, unseen by admission
+    /// control, however long (start-up warns; [`Config::warnings`]).
     /// 1..=1024.
     pub max_concurrent_streams: u32,
     /// A new connection must send its first bytes (the HTTP/2 preface or the
@@ -176,7 +180,7 @@ impl Default for ServerConfig {
             max_motion_agents: 64,
             drain_timeout_s: 20.0,
             max_connections: 512,
-            max_concurrent_streams: 32,
+            max_concurrent_streams: 128,
             handshake_timeout_ms: 5000,
             connection_idle_timeout_s: 120,
             http2_keepalive_interval_s: 20,
@@ -429,6 +433,28 @@ impl Config {
         Ok(cfg)
     }
 
+    /// Settings that are in range but defeat another: logged at start-up.
+    /// Today one: a connection's stream limit too low for it to overflow
+    /// the admission queue, so that an overloaded single-connection client
+    /// (a planner) queues in its own channel instead of being shed.
+    pub fn warnings(&self) -> Vec<String> {
+        let s = &self.server;
+        let streams = s.max_concurrent_streams as usize;
+        let refused_above = s.max_concurrent_requests + s.max_queued_requests;
+        let shed_above = s.max_concurrent_requests + s.queue_shed_depth.max(s.max_concurrent_requests);
+        let sheds =
+            streams > refused_above || (s.queue_target_ms > 0 && streams > shed_above) || s.max_queue_wait_ms > 0;
+        let mut out = Vec::new();
+        if !sheds {
+            out.push(format!(
+                "server.max_concurrent_streams = {streams} cannot overflow the admission queue \
+                 (max_concurrent_requests + max_queued_requests = {refused_above}): an overloaded client on one \
+                 connection waits in its own channel instead of getting RESOURCE_EXHAUSTED; raise it above {refused_above}"
+            ));
+        }
+        out
+    }
+
     /// Checks every key against its range (see each field's documentation);
     /// the first key out of range is the error. Run again after changing a
     /// loaded config (command-line flags).
@@ -634,6 +660,23 @@ mod tests {
         assert_eq!(c, Config::default(), "loading nothing gives the defaults");
         assert_eq!(c.server.max_message_bytes, 16 << 20);
         assert_eq!(c.server.max_request_memory_bytes, 256 << 20);
+    }
+
+    #[test]
+    fn a_stream_limit_too_low_to_overflow_the_queue_is_warned() {
+        assert_eq!(Config::default().warnings(), Vec::<String>::new(), "the defaults let one connection be shed");
+        let mut c = Config::default();
+        c.server.max_concurrent_streams = 32; // pipeline 2 + queue 64 = 66, standing rule past 2 + 32
+        let w = c.warnings();
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("server.max_concurrent_streams = 32") && w[0].contains("above 66"), "{}", w[0]);
+        // Either shedding rule reachable from one connection is enough.
+        c.server.max_concurrent_streams = 35;
+        assert!(c.warnings().is_empty(), "35 streams pass the standing-queue rule's 34");
+        c.server.queue_target_ms = 0;
+        assert_eq!(c.warnings().len(), 1, "without the standing rule only the queue's end sheds");
+        c.server.max_queue_wait_ms = 10;
+        assert!(c.warnings().is_empty(), "a fixed wait limit sheds whatever the streams");
     }
 
     /// Every value out of range is refused at load, by the key's name:

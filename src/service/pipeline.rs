@@ -295,7 +295,7 @@ impl Pipeline {
             let (air, joint, scene) = (self.air.spec.clone(), self.joint[0].spec.clone(), scene.clone());
             let budget = self.budget(&cancel);
             self.blocking("rerasterize", &slot, &cancel, move || {
-                Ok(rerasterize(&air, &joint, &scene, pair, &bases, &out, &budget)?)
+                Ok(rerasterize(&air, &joint, &scene, pair, bases, &out, &budget)?)
             })
             .await?
         } else {

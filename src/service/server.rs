@@ -250,6 +250,9 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     // A config built in code (tests, library users) gets the same checks.
     cfg.validate()?;
+    for w in cfg.warnings() {
+        tracing::warn!("{w}");
+    }
     telemetry::handle();
     ignore_stray_signals();
     let (health, health_service) = tonic_health::server::health_reporter();

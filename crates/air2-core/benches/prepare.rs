@@ -25,7 +25,7 @@ use air2_core::raster::DrawBudget;
 use air2_core::scene::decode::Horizon;
 use air2_core::scene::{FUTURE_STEPS, Limits, Scene};
 use air2_core::tensors::{AirSpec, JointSpec, Outputs};
-use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use criterion::{BatchSize, BenchmarkId, Criterion, criterion_group, criterion_main};
 use prost::Message;
 use std::hint::black_box;
 
@@ -108,7 +108,7 @@ fn bench(c: &mut Criterion) {
     // Everything the server's "raster" stage runs for one request, twice.
     let whole = |bytes: &prost::bytes::Bytes| {
         let p = prepare_interaction(bytes, &air, &joint, &limits, &budget).unwrap();
-        rerasterize(&air, &joint, &p.scene, p.pair, &p.bases, &out, &budget).unwrap()
+        rerasterize(&air, &joint, &p.scene, p.pair, p.bases, &out, &budget).unwrap()
     };
 
     if let Some(real) = air2_core::fixture::shared_data("womd/real-1.tfrecord") {
@@ -131,7 +131,12 @@ fn bench(c: &mut Criterion) {
             b.iter(|| prepare_interaction(black_box(&bytes), &air, &joint, &limits, &budget).unwrap())
         });
         g.bench_function("rerasterize", |b| {
-            b.iter(|| rerasterize(&air, &joint, black_box(&p.scene), p.pair, &p.bases, &out, &budget).unwrap())
+            // The server draws on the bases it owns; the copy is setup here.
+            b.iter_batched(
+                || p.bases.clone(),
+                |bases| rerasterize(&air, &joint, black_box(&p.scene), p.pair, bases, &out, &budget).unwrap(),
+                BatchSize::SmallInput,
+            )
         });
         g.bench_function("prepare+rerasterize", |b| b.iter(|| whole(black_box(&bytes))));
         g.finish();

@@ -92,7 +92,7 @@ pub fn request(data: &[u8]) -> bool {
         valid = true;
         check_rows(&p.rows, 2);
         let rows = if joint.raster_mode() == RasterMode::Rerasterized {
-            let rows = rerasterize(&s.air, joint, &p.scene, p.pair, &p.bases, &outputs(2, seed, false), &budget)
+            let rows = rerasterize(&s.air, joint, &p.scene, p.pair, p.bases, &outputs(2, seed, false), &budget)
                 .expect("a validated pair re-rasterizes");
             check_rows(&rows, 2);
             rows

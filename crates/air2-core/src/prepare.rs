@@ -100,13 +100,13 @@ pub fn prepare_interaction(
 }
 
 /// The AIR² rows of a re-rasterized pair: each agent's base image with the
-/// partner's top-1 AIR future (from `air_out`) drawn on.
+/// partner's top-1 AIR future (from `air_out`) drawn on, in place.
 pub fn rerasterize(
     air: &AirSpec,
     joint: &JointSpec,
     scene: &Scene,
     pair: [usize; 2],
-    bases: &[Raster],
+    bases: Vec<Raster>,
     air_out: &Outputs,
     budget: &DrawBudget,
 ) -> Result<Rows, PrepareError> {

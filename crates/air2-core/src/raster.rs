@@ -354,9 +354,20 @@ impl Raster {
     }
 
     pub fn to_chw(&self) -> Vec<f32> {
-        let mut v = vec![0.0; 3 * (self.width() * self.height()) as usize];
-        self.write_chw(&mut v);
+        let mut v = Vec::new();
+        self.append_chw(&mut v);
         v
+    }
+
+    /// Appends the image as [`Raster::write_chw`] lays it out. Not through
+    /// `write_chw` on a zeroed buffer: zeroing a request's 2.4 MB of images
+    /// first cost as much as converting them (perf, `air2 serve` on real-1).
+    pub fn append_chw(&self, out: &mut Vec<f32>) {
+        let px = self.pixmap.data();
+        out.reserve(3 * px.len() / 4);
+        for c in 0..3 {
+            out.extend(px.chunks_exact(4).map(|p| unit(p[c])));
+        }
     }
 
     /// PNG for people (448 wide, 224 high by default).
@@ -477,12 +488,26 @@ impl Rasterizer {
         trajectory: &[[f64; 2]],
         budget: &DrawBudget,
     ) -> Result<Raster, RasterError> {
+        self.overlay_metered(base.clone(), scene, agent, trajectory, &mut Meter::new(budget))
+    }
+
+    /// [`Rasterizer::overlay_within`] drawn onto `base` itself, which the
+    /// caller no longer needs: the server's re-rasterization, where copying
+    /// each 400 kB base image first was measurable.
+    pub fn overlay_onto(
+        &self,
+        base: Raster,
+        scene: &Scene,
+        agent: usize,
+        trajectory: &[[f64; 2]],
+        budget: &DrawBudget,
+    ) -> Result<Raster, RasterError> {
         self.overlay_metered(base, scene, agent, trajectory, &mut Meter::new(budget))
     }
 
     fn overlay_metered(
         &self,
-        base: &Raster,
+        base: Raster,
         scene: &Scene,
         agent: usize,
         trajectory: &[[f64; 2]],
@@ -498,7 +523,7 @@ impl Rasterizer {
         let stride = self.config.overlay_stride;
         let pts: Vec<(f32, f32)> =
             trajectory.iter().skip(stride - 1).step_by(stride).map(|&[x, y]| view.to_pixel(x, y)).collect();
-        let mut pixmap = base.pixmap.clone();
+        let mut pixmap = base.pixmap;
         let stroke = Stroke { width: self.config.overlay_line_width, ..Stroke::default() };
         for i in (0..pts.len().saturating_sub(1)).rev() {
             let (a, b) = (pts[i], pts[i + 1]);
@@ -1121,7 +1146,8 @@ mod tests {
             let mut pixmap = Pixmap::new(r.config.width, r.config.height).unwrap();
             r.draw_road(&mut pixmap, s, &r.view(s, a).unwrap(), &mut road).unwrap();
             let mut overlay = Meter::new(&DrawBudget::UNLIMITED);
-            r.overlay_metered(&base, s, a, &s.current_state(a).constant_velocity_future(), &mut overlay).unwrap();
+            r.overlay_metered(base.clone(), s, a, &s.current_state(a).constant_velocity_future(), &mut overlay)
+                .unwrap();
             out.push(Drawn { agent_id: s.agents[a].id, total: total.drawn, road: road.drawn, overlay: overlay.drawn });
         }
         out

@@ -150,16 +150,37 @@ impl Rows {
         self.pair_kind.extend_from_slice(&other.pair_kind);
     }
 
+    /// Row `i` alone, as a batch of one.
+    pub fn row(&self, i: usize) -> Rows {
+        assert!(i < self.n, "row {i} of {}", self.n);
+        let part = |v: &[f32]| {
+            let len = v.len() / self.n.max(1);
+            v[i * len..(i + 1) * len].to_vec()
+        };
+        Rows {
+            n: 1,
+            chw: self.chw,
+            height: self.height,
+            width: self.width,
+            image: part(&self.image),
+            features: part(&self.features),
+            agent_type: part(&self.agent_type),
+            partner_type: part(&self.partner_type),
+            pair_kind: part(&self.pair_kind),
+        }
+    }
+
     pub fn is_joint(&self) -> bool {
         !self.pair_kind.is_empty()
     }
 
     /// The image tensor of `images`, one CHW block each, in order.
     fn set_images(&mut self, images: &[Raster]) {
-        self.image = vec![0f32; images.len() * self.chw];
-        for (img, out) in images.iter().zip(self.image.chunks_exact_mut(self.chw)) {
-            img.write_chw(out);
+        self.image = Vec::with_capacity(images.len() * self.chw);
+        for img in images {
+            img.append_chw(&mut self.image);
         }
+        debug_assert_eq!(self.image.len(), images.len() * self.chw);
     }
 }
 
@@ -361,7 +382,8 @@ impl AirSpec {
 
 /// The re-rasterized input of a pair: each agent's base image and each
 /// agent's predicted future (80 world points), drawn on the other's image.
-pub type Rerasterized<'a> = (&'a [Raster], [&'a [[f64; 2]]; 2]);
+/// The bases are drawn on in place (they are not needed afterwards).
+pub type Rerasterized<'a> = (Vec<Raster>, [&'a [[f64; 2]]; 2]);
 
 /// Pre- and post-processing of an AIR² (joint) model, from its contract.
 pub struct JointSpec {
@@ -441,13 +463,22 @@ impl JointSpec {
     ) -> Result<Rows, InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
-        let images = on_two_threads(2, rerasterized.is_none(), |k| {
-            let (a, b) = (pair[k], pair[1 - k]);
-            match rerasterized {
-                Some((bases, futures)) => self.rasterizer.overlay_within(&bases[k], scene, a, futures[1 - k], budget),
-                None => self.rasterizer.render_within(scene, a, Some(b), budget),
+        let images = match rerasterized {
+            // One thread: at 0.1 ms an overlay, a second costs more than it saves.
+            Some((bases, futures)) => {
+                if bases.len() != 2 {
+                    return Err(InferenceError::Run(format!("a pair has 2 base images, got {}", bases.len())));
+                }
+                bases
+                    .into_iter()
+                    .enumerate()
+                    .map(|(k, base)| self.rasterizer.overlay_onto(base, scene, pair[k], futures[1 - k], budget))
+                    .collect::<Result<Vec<_>, _>>()?
             }
-        })?;
+            None => {
+                on_two_threads(2, true, |k| self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget))?
+            }
+        };
         rows.set_images(&images);
         for k in 0..2 {
             let (a, b) = (pair[k], pair[1 - k]);
