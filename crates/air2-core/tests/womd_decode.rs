@@ -161,6 +161,51 @@ fn unusual_encodings_decode_as_prost_decodes_them() {
     assert!(decode_scenario(&wrong_wire, Horizon::Full).is_err());
 }
 
+/// Runs of canonical points are read a run at a time (`map_points`): a run
+/// broken by other layouts and fields, with and without z, decodes as
+/// prost decodes it, and bytes after a lane that read as one more of its
+/// points are the next field's, refused as prost refuses them.
+#[test]
+fn runs_of_points_stop_where_their_layout_or_their_message_ends() {
+    let base = scenario(&FixtureSpec::small(5)).encode_to_vec();
+    let xyz = |x: f64| [double(1, x), double(2, -x), double(3, 0.5)].concat();
+    let xy = |x: f64| [double(1, x), double(2, x + 1.0)].concat();
+    let mut lane = Vec::new();
+    for p in [xyz(1.0), xyz(2.0), xy(3.0), xyz(4.0)] {
+        field(&mut lane, 8, 2, &p);
+    }
+    field(&mut lane, 2, 0, &[2]); // the type between two runs
+    field(&mut lane, 8, 2, &[double(2, 6.0), double(1, 5.0)].concat()); // y first: prost's path
+    for p in [xyz(7.0), xy(8.0)] {
+        field(&mut lane, 8, 2, &p);
+    }
+    let mut feature = Vec::new();
+    field(&mut feature, 1, 0, &[0x92, 0x4e]);
+    field(&mut feature, 3, 2, &lane);
+    let mut bytes = base.clone();
+    field(&mut bytes, 8, 2, &feature);
+    assert!(agrees(&bytes), "mixed runs");
+    let decoded = decode_scenario(&bytes, Horizon::History).unwrap();
+    let Some(waymo::map_feature::FeatureData::Lane(l)) = &decoded.map_features.last().unwrap().feature_data else {
+        panic!("a lane")
+    };
+    let xs: Vec<f64> = l.polyline.iter().map(|p| p.x.unwrap()).collect();
+    assert_eq!(xs, [1.0, 2.0, 3.0, 4.0, 5.0, 7.0, 8.0]);
+
+    // After the lane, the feature's field 8 (a crosswalk, key 0x42 like the
+    // lane's points) holding what reads as one more canonical point: prost
+    // refuses it (field 1 of a crosswalk is a message, not a fixed64), and
+    // so do we.
+    let mut feature = Vec::new();
+    field(&mut feature, 1, 0, &[0x93, 0x4e]);
+    field(&mut feature, 3, 2, &lane);
+    field(&mut feature, 8, 2, &xyz(9.0));
+    let mut bytes = base.clone();
+    field(&mut bytes, 8, 2, &feature);
+    assert!(reference_decode(&bytes, Horizon::Full).is_err());
+    assert!(decode_scenario(&bytes, Horizon::Full).is_err(), "a run read past its lane");
+}
+
 #[test]
 fn every_cut_of_a_record_decodes_as_prost_decodes_it_or_is_refused() {
     let bytes = scenario(&FixtureSpec::small(6)).encode_to_vec();

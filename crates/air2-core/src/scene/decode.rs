@@ -135,6 +135,15 @@ fn map_feature_field(f: &mut waymo::MapFeature, buf: &mut &[u8], ctx: DecodeCont
     if tag == 1 {
         return encoding::int64::merge(wire_type, f.id.get_or_insert(0), buf, ctx);
     }
+    // What `buf` will hold once the variant's body is read: its polyline
+    // reads runs of points up to there (`map_points`). A length past the
+    // end is left for merge_loop to refuse, as prost does.
+    let mut peek = *buf;
+    let limit = encoding::decode_varint(&mut peek)
+        .ok()
+        .and_then(|len| usize::try_from(len).ok())
+        .and_then(|len| peek.len().checked_sub(len))
+        .unwrap_or(usize::MAX);
     macro_rules! variant {
         ($variant:ident, $field:expr) => {{
             check_wire_type(WireType::LengthDelimited, wire_type)?;
@@ -149,13 +158,13 @@ fn map_feature_field(f: &mut waymo::MapFeature, buf: &mut &[u8], ctx: DecodeCont
         // A lane's type is field 2 and its polyline 8; a road line's and a
         // road edge's, 1 and 2.
         3 => variant!(Lane, |l: &mut waymo::LaneCenter, buf: &mut &[u8], ctx| {
-            typed_polyline((2, &mut l.r#type), (8, &mut l.polyline), buf, ctx)
+            typed_polyline((2, &mut l.r#type), (8, &mut l.polyline), buf, ctx, limit)
         }),
         4 => variant!(RoadLine, |l: &mut waymo::RoadLine, buf: &mut &[u8], ctx| {
-            typed_polyline((1, &mut l.r#type), (2, &mut l.polyline), buf, ctx)
+            typed_polyline((1, &mut l.r#type), (2, &mut l.polyline), buf, ctx, limit)
         }),
         5 => variant!(RoadEdge, |l: &mut waymo::RoadEdge, buf: &mut &[u8], ctx| {
-            typed_polyline((1, &mut l.r#type), (2, &mut l.polyline), buf, ctx)
+            typed_polyline((1, &mut l.r#type), (2, &mut l.polyline), buf, ctx, limit)
         }),
         7 => variant!(StopSign, |p: &mut waymo::StopSign, buf: &mut &[u8], ctx| {
             let (tag, wire_type) = decode_key(buf)?;
@@ -164,9 +173,21 @@ fn map_feature_field(f: &mut waymo::MapFeature, buf: &mut &[u8], ctx: DecodeCont
                 _ => skip_field(wire_type, tag, buf, ctx),
             }
         }),
-        8 => variant!(Crosswalk, |p: &mut waymo::Crosswalk, buf: &mut &[u8], ctx| polygon(&mut p.polygon, buf, ctx)),
-        9 => variant!(SpeedBump, |p: &mut waymo::SpeedBump, buf: &mut &[u8], ctx| polygon(&mut p.polygon, buf, ctx)),
-        10 => variant!(Driveway, |p: &mut waymo::Driveway, buf: &mut &[u8], ctx| polygon(&mut p.polygon, buf, ctx)),
+        8 => variant!(Crosswalk, |p: &mut waymo::Crosswalk, buf: &mut &[u8], ctx| polygon(
+            &mut p.polygon,
+            buf,
+            ctx,
+            limit
+        )),
+        9 => variant!(SpeedBump, |p: &mut waymo::SpeedBump, buf: &mut &[u8], ctx| polygon(
+            &mut p.polygon,
+            buf,
+            ctx,
+            limit
+        )),
+        10 => {
+            variant!(Driveway, |p: &mut waymo::Driveway, buf: &mut &[u8], ctx| polygon(&mut p.polygon, buf, ctx, limit))
+        }
         _ => skip_field(wire_type, tag, buf, ctx),
     }
 }
@@ -178,50 +199,83 @@ fn typed_polyline(
     (points_tag, points): (u32, &mut Vec<waymo::MapPoint>),
     buf: &mut &[u8],
     ctx: DecodeContext,
+    limit: usize,
 ) -> Result<(), DecodeError> {
     let (tag, wire_type) = decode_key(buf)?;
     if tag == type_tag {
         encoding::int32::merge(wire_type, ty.get_or_insert(0), buf, ctx)
     } else if tag == points_tag {
-        map_point(wire_type, points, buf, ctx)
+        map_points(wire_type, points_tag, points, buf, ctx, limit)
     } else {
         skip_field(wire_type, tag, buf, ctx)
     }
 }
 
 /// A crosswalk's, speed bump's or driveway's field: its polygon is field 1.
-fn polygon(points: &mut Vec<waymo::MapPoint>, buf: &mut &[u8], ctx: DecodeContext) -> Result<(), DecodeError> {
+fn polygon(
+    points: &mut Vec<waymo::MapPoint>,
+    buf: &mut &[u8],
+    ctx: DecodeContext,
+    limit: usize,
+) -> Result<(), DecodeError> {
     let (tag, wire_type) = decode_key(buf)?;
     match tag {
-        1 => map_point(wire_type, points, buf, ctx),
+        1 => map_points(wire_type, 1, points, buf, ctx, limit),
         _ => skip_field(wire_type, tag, buf, ctx),
     }
 }
 
-/// One element of a repeated `MapPoint` field. The canonical encoding
-/// (tags 1, 2, 3 as fixed64, in order, nothing else) is read in place;
-/// anything else is decoded by prost. z is not kept: no scene reads it.
-fn map_point(
+/// A point in its canonical encoding at the start of `b` (its length byte,
+/// then x and y as tags 1 and 2, fixed64, then z as tag 3 or nothing):
+/// x, y and the bytes it takes.
+#[inline]
+fn canonical_point(b: &[u8]) -> Option<(f64, f64, usize)> {
+    let len = usize::from(*b.first()?);
+    let p = b.get(1..1 + len)?;
+    let canonical = matches!(len, 18 | 27) && p[0] == 0x09 && p[9] == 0x11 && (len == 18 || p[18] == 0x19);
+    let f64_at = |i: usize| f64::from_le_bytes(p[i..i + 8].try_into().expect("8 bytes"));
+    canonical.then(|| (f64_at(1), f64_at(10), 1 + len))
+}
+
+/// One element of a repeated `MapPoint` field (field `tag`), and the run of
+/// canonical ones right after it, up to `limit` (what `buf` holds after the
+/// enclosing message): one call per run instead of per point. The canonical
+/// encoding is read in place; anything else is decoded by prost. z is not
+/// kept: no scene reads it.
+fn map_points(
     wire_type: WireType,
+    tag: u32,
     points: &mut Vec<waymo::MapPoint>,
     buf: &mut &[u8],
     ctx: DecodeContext,
+    limit: usize,
 ) -> Result<(), DecodeError> {
     check_wire_type(WireType::LengthDelimited, wire_type)?;
-    let f64_at = |b: &[u8], i: usize| f64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
-    // x and y (tags 1 and 2, fixed64), then z (tag 3) or nothing.
-    let canonical = |b: &[u8]| b[0] == 0x09 && b[9] == 0x11 && (b.len() == 18 || b.len() == 27 && b[18] == 0x19);
-    if let Some((&len, rest)) = buf.split_first()
-        && let Some(b) = rest.get(..usize::from(len)).filter(|b| matches!(b.len(), 18 | 27) && canonical(b))
-    {
-        points.push(waymo::MapPoint { x: Some(f64_at(b, 1)), y: Some(f64_at(b, 10)), z: None });
-        *buf = &rest[b.len()..];
-        return Ok(());
+    if points.is_empty() {
+        // One point per 20 bytes of the enclosing message (the shortest
+        // canonical point), so a polyline grows once, not log2(n) times;
+        // bounded by the message's bytes, which `scene::wire` has counted.
+        points.reserve(buf.len().saturating_sub(limit) / 20);
     }
-    let mut p = waymo::MapPoint::default();
-    encoding::message::merge(wire_type, &mut p, buf, ctx)?;
-    p.z = None;
-    points.push(p);
+    if let Some((x, y, n)) = canonical_point(buf) {
+        points.push(waymo::MapPoint { x: Some(x), y: Some(y), z: None });
+        *buf = &buf[n..];
+    } else {
+        let mut p = waymo::MapPoint::default();
+        encoding::message::merge(wire_type, &mut p, buf, ctx)?;
+        p.z = None;
+        points.push(p);
+    }
+    // The key of this field, when it is one byte (field numbers up to 15).
+    let key = u8::try_from(tag << 3 | 2).ok();
+    while let Some(key) = key
+        && buf.first() == Some(&key)
+        && let Some((x, y, n)) = canonical_point(&buf[1..])
+        && buf.len() >= limit.saturating_add(1 + n)
+    {
+        points.push(waymo::MapPoint { x: Some(x), y: Some(y), z: None });
+        *buf = &buf[1 + n..];
+    }
     Ok(())
 }
 

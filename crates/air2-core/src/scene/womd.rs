@@ -93,49 +93,44 @@ impl Scene {
         let mut total_points = 0usize;
         for (fi, f) in s.map_features.iter().enumerate() {
             let at = |what: &str| format!("{field}.map_features[{fi}].{what}");
-            let (kind, points, what): (_, Vec<&waymo::MapPoint>, _) = match &f.feature_data {
+            let (kind, points, what): (_, &[waymo::MapPoint], _) = match &f.feature_data {
                 Some(FeatureData::Lane(l)) => (
                     FeatureKind::Lane(LaneType::from_code(l.r#type.unwrap_or(0)).unwrap_or(LaneType::Undefined)),
-                    l.polyline.iter().collect(),
+                    &l.polyline,
                     "lane.polyline",
                 ),
                 Some(FeatureData::RoadLine(l)) => (
                     FeatureKind::RoadLine(
                         RoadLineType::from_code(l.r#type.unwrap_or(0)).unwrap_or(RoadLineType::Unknown),
                     ),
-                    l.polyline.iter().collect(),
+                    &l.polyline,
                     "road_line.polyline",
                 ),
                 Some(FeatureData::RoadEdge(l)) => (
                     FeatureKind::RoadEdge(
                         RoadEdgeType::from_code(l.r#type.unwrap_or(0)).unwrap_or(RoadEdgeType::Unknown),
                     ),
-                    l.polyline.iter().collect(),
+                    &l.polyline,
                     "road_edge.polyline",
                 ),
-                Some(FeatureData::StopSign(p)) => {
-                    (FeatureKind::StopSign, p.position.iter().collect(), "stop_sign.position")
-                }
-                Some(FeatureData::Crosswalk(p)) => {
-                    (FeatureKind::Crosswalk, p.polygon.iter().collect(), "crosswalk.polygon")
-                }
-                Some(FeatureData::SpeedBump(p)) => {
-                    (FeatureKind::SpeedBump, p.polygon.iter().collect(), "speed_bump.polygon")
-                }
-                Some(FeatureData::Driveway(p)) => {
-                    (FeatureKind::Driveway, p.polygon.iter().collect(), "driveway.polygon")
-                }
+                Some(FeatureData::StopSign(p)) => (FeatureKind::StopSign, p.position.as_slice(), "stop_sign.position"),
+                Some(FeatureData::Crosswalk(p)) => (FeatureKind::Crosswalk, &p.polygon, "crosswalk.polygon"),
+                Some(FeatureData::SpeedBump(p)) => (FeatureKind::SpeedBump, &p.polygon, "speed_bump.polygon"),
+                Some(FeatureData::Driveway(p)) => (FeatureKind::Driveway, &p.polygon, "driveway.polygon"),
                 // A feature with no data draws nothing; skipping it is harmless.
                 None => continue,
             };
             total_points += points.len();
             check_count(|| format!("{field}.map_features (points in all)"), total_points, limits.max_map_points)?;
-            let mut pts = Vec::with_capacity(points.len());
-            for (pi, p) in points.iter().enumerate() {
-                let (x, y) = (p.x.unwrap_or(0.0), p.y.unwrap_or(0.0));
-                check_coordinate(x, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].x", at(what)), r))?;
-                check_coordinate(y, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].y", at(what)), r))?;
-                pts.push([x, y]);
+            let pts: Vec<[f64; 2]> = points.iter().map(|p| [p.x.unwrap_or(0.0), p.y.unwrap_or(0.0)]).collect();
+            // One comparison per coordinate (tens of thousands in a real
+            // scene); the error, naming the first bad one, only on failure.
+            let max = limits.max_abs_coordinate;
+            if !pts.iter().flatten().all(|v| v.is_finite() && v.abs() <= max) {
+                for (pi, &[x, y]) in pts.iter().enumerate() {
+                    check_coordinate(x, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].x", at(what)), r))?;
+                    check_coordinate(y, limits).map_err(|r| SceneError::invalid(format!("{}[{pi}].y", at(what)), r))?;
+                }
             }
             if pts.is_empty() {
                 continue;
