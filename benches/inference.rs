@@ -58,23 +58,9 @@ fn bench(c: &mut Criterion) {
     let (_, mut joint_1b) = load_backend(DEFAULT_AIR2, air2_core::contract::ModelKind::Air2, &one).unwrap();
     let air_halves = [air_rows.row(0), air_rows.row(1)];
     let joint_halves = [joint_rows.row(0), joint_rows.row(1)];
-    g.bench_function("air_1_image_x2_parallel", |b| {
-        b.iter(|| {
-            std::thread::scope(|s| {
-                let h = s.spawn(|| air_1b.run(&air_halves[1]).unwrap());
-                air_1.run(&air_halves[0]).unwrap();
-                h.join().unwrap();
-            })
-        })
-    });
+    g.bench_function("air_1_image_x2_parallel", |b| b.iter(|| both_at_once([&mut air_1, &mut air_1b], &air_halves)));
     g.bench_function("air2_1_image_x2_parallel", |b| {
-        b.iter(|| {
-            std::thread::scope(|s| {
-                let h = s.spawn(|| joint_1b.run(&joint_halves[1]).unwrap());
-                joint_1.run(&joint_halves[0]).unwrap();
-                h.join().unwrap();
-            })
-        })
+        b.iter(|| both_at_once([&mut joint_1, &mut joint_1b], &joint_halves))
     });
     for pairs in [2usize, 4, 8] {
         let mut rows = Rows::new(joint_rows.height, joint_rows.width);
@@ -98,6 +84,16 @@ fn bench(c: &mut Criterion) {
     let air_model = AirModel::load(DEFAULT_AIR, &opts).unwrap();
     let mut model = JointModel::load(DEFAULT_AIR2, Some(air_model), &opts).unwrap();
     c.bench_function("library/joint_predict", |b| b.iter(|| model.predict(&scene, pair, 6).unwrap()));
+}
+
+/// Row k on session k, the two calls at once.
+fn both_at_once<B: Backend + Send>(sessions: [&mut B; 2], rows: &[Rows; 2]) {
+    let [a, b] = sessions;
+    std::thread::scope(|s| {
+        let other = s.spawn(|| b.run(&rows[1]).unwrap());
+        a.run(&rows[0]).unwrap();
+        other.join().unwrap();
+    });
 }
 
 criterion_group! {
