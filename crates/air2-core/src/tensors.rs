@@ -280,19 +280,14 @@ fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
     type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
 }
 
-/// `f(0), …, f(n - 1)`, with `split` the second half computed on a second
-/// thread: a pair's two base images take the time of one where a core is
+/// `f(0), …, f(n - 1)`, the second half computed on a second thread: a pair's two base images take the time of one where a core is
 /// free (a request alone on the server), and cost one short-lived thread
 /// where none is. Not for overlays: at 0.1 ms an image the thread costs more
 /// than it saves (benches/prepare.rs). The images are independent (each
 /// has its own drawing budget).
-fn on_two_threads<T: Send, E: Send>(
-    n: usize,
-    split: bool,
-    f: impl Fn(usize) -> Result<T, E> + Sync,
-) -> Result<Vec<T>, E> {
+fn on_two_threads<T: Send, E: Send>(n: usize, f: impl Fn(usize) -> Result<T, E> + Sync) -> Result<Vec<T>, E> {
     let run = |range: std::ops::Range<usize>| range.map(&f).collect::<Result<Vec<T>, E>>();
-    if n < 2 || !split {
+    if n < 2 {
         return run(0..n);
     }
     let half = n / 2;
@@ -351,8 +346,7 @@ impl AirSpec {
             rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
         }
-        let images =
-            on_two_threads(agents.len(), true, |k| self.rasterizer.render_within(scene, agents[k], None, budget))?;
+        let images = on_two_threads(agents.len(), |k| self.rasterizer.render_within(scene, agents[k], None, budget))?;
         rows.set_images(&images);
         rows.n = agents.len();
         Ok((rows, images))
@@ -475,9 +469,7 @@ impl JointSpec {
                     .map(|(k, base)| self.rasterizer.overlay_onto(base, scene, pair[k], futures[1 - k], budget))
                     .collect::<Result<Vec<_>, _>>()?
             }
-            None => {
-                on_two_threads(2, true, |k| self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget))?
-            }
+            None => on_two_threads(2, |k| self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget))?,
         };
         rows.set_images(&images);
         for k in 0..2 {
