@@ -17,13 +17,14 @@ fn bench(c: &mut Criterion) {
     let r = Rasterizer::new(RasterConfig::default()).unwrap();
     let big = Scene::from_womd(&scenario(&FixtureSpec::womd_sized(3)), &Limits::default(), "s").unwrap();
     let small = Scene::from_womd(&scenario(&FixtureSpec::small(1)), &Limits::default(), "s").unwrap();
-    let mut chw = vec![0f32; RasterConfig::default().chw_len()];
+    let mut chw = Vec::with_capacity(RasterConfig::default().chw_len());
 
     let mut g = c.benchmark_group("raster");
     g.bench_function("womd_sized/base", |b| b.iter(|| r.render(black_box(&big), 0, None).unwrap()));
     g.bench_function("womd_sized/base+chw", |b| {
         b.iter(|| {
-            r.render(black_box(&big), 0, None).unwrap().write_chw(&mut chw);
+            chw.clear();
+            r.render(black_box(&big), 0, None).unwrap().append_chw(&mut chw);
         })
     });
     g.bench_function("womd_sized/green", |b| b.iter(|| r.render(black_box(&big), 0, Some(1)).unwrap()));

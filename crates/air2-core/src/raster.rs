@@ -327,21 +327,7 @@ impl Raster {
         [p.red(), p.green(), p.blue()]
     }
 
-    /// Writes the image as float32 CHW with values in [0, 1], the networks'
-    /// input layout; `out` must hold `3 * width * height` values.
-    pub fn write_chw(&self, out: &mut [f32]) {
-        let n = (self.width() * self.height()) as usize;
-        assert_eq!(out.len(), 3 * n, "CHW buffer size");
-        let (r, rest) = out.split_at_mut(n);
-        let (g, b) = rest.split_at_mut(n);
-        for (i, px) in self.pixmap.data().chunks_exact(4).enumerate() {
-            r[i] = unit(px[0]);
-            g[i] = unit(px[1]);
-            b[i] = unit(px[2]);
-        }
-    }
-
-    /// The same layout as [`Raster::write_chw`] in bytes, for compact
+    /// The same layout as [`Raster::append_chw`] in bytes, for compact
     /// training shards; [`unit`] turns each byte into the network's value.
     pub fn write_chw_u8(&self, out: &mut [u8]) {
         let n = (self.width() * self.height()) as usize;
@@ -359,8 +345,9 @@ impl Raster {
         v
     }
 
-    /// Appends the image as [`Raster::write_chw`] lays it out. Not through
-    /// `write_chw` on a zeroed buffer: zeroing a request's 2.4 MB of images
+    /// Appends the image as float32 CHW with values in [0, 1], the
+    /// networks' input layout (a batch's images one after another). Appended,
+    /// not written into a zeroed buffer: zeroing a request's 2.4 MB of images
     /// first cost as much as converting them (perf, `air2 serve` on real-1).
     pub fn append_chw(&self, out: &mut Vec<f32>) {
         let px = self.pixmap.data();

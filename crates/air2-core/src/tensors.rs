@@ -280,9 +280,10 @@ fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
     type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
 }
 
-/// `f(0), …, f(n - 1)`, the second half computed on a second thread: a pair's two base images take the time of one where a core is
-/// free (a request alone on the server), and cost one short-lived thread
-/// where none is. Not for overlays: at 0.1 ms an image the thread costs more
+/// `f(0), …, f(n - 1)`, the second half computed on a second thread: a
+/// pair's two base images take the time of one where a core is free (a
+/// request alone on the server), and cost one short-lived thread where none
+/// is. Not for overlays: at 0.1 ms an image the thread costs more
 /// than it saves (benches/prepare.rs). The images are independent (each
 /// has its own drawing budget).
 fn on_two_threads<T: Send, E: Send>(n: usize, f: impl Fn(usize) -> Result<T, E> + Sync) -> Result<Vec<T>, E> {

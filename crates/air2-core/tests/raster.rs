@@ -204,11 +204,7 @@ fn chw_buffer_is_planar_rgb_in_unit_range() {
         bytes.iter().zip(&chw).all(|(&b, &f)| air2_core::raster::unit(b) == f),
         "u8 shards decode to the same tensor"
     );
-    // Appending (a batch's images one after another) and writing into a
-    // buffer lay out the same values.
-    let mut written = vec![-1.0; chw.len()];
-    img.write_chw(&mut written);
-    assert_eq!(written, chw);
+    // Appending (a batch's images one after another) keeps what is there.
     let mut batch = vec![7.0f32];
     img.append_chw(&mut batch);
     img.append_chw(&mut batch);
