@@ -350,10 +350,35 @@ impl Raster {
     /// not written into a zeroed buffer: zeroing a request's 2.4 MB of images
     /// first cost as much as converting them (perf, `air2 serve` on real-1).
     pub fn append_chw(&self, out: &mut Vec<f32>) {
-        let px = self.pixmap.data();
-        out.reserve(3 * px.len() / 4);
-        for c in 0..3 {
-            out.extend(px.chunks_exact(4).map(|p| unit(p[c])));
+        let n = self.chw_len();
+        out.reserve(n);
+        let start = out.len();
+        self.write_chw(&mut out.spare_capacity_mut()[..n]);
+        // SAFETY: `write_chw` wrote all `n` floats after `start`.
+        unsafe { out.set_len(start + n) };
+    }
+
+    /// Floats in [`Raster::append_chw`]'s layout: 3 x height x width.
+    pub fn chw_len(&self) -> usize {
+        3 * (self.width() * self.height()) as usize
+    }
+
+    /// Writes every one of `out`'s [`Raster::chw_len`] floats, in
+    /// [`Raster::append_chw`]'s layout: the one float conversion. Into
+    /// uninitialised memory, so a caller can fill a batch's tensor from
+    /// several threads without zeroing it first ([`crate::tensors`]).
+    pub fn write_chw(&self, out: &mut [std::mem::MaybeUninit<f32>]) {
+        let (px, _) = self.pixmap.data().as_chunks::<4>();
+        assert_eq!(out.len(), 3 * px.len(), "CHW buffer size");
+        for (c, plane) in out.chunks_exact_mut(px.len()).enumerate() {
+            // A pixel as one little-endian word, its channel shifted out:
+            // this compiles to whole-vector shifts and conversions, where
+            // picking every fourth byte did not (2.6x faster, same floats:
+            // `unit` of the same byte).
+            let shift = 8 * c;
+            for (o, p) in plane.iter_mut().zip(px) {
+                o.write(unit((u32::from_le_bytes(*p) >> shift) as u8));
+            }
         }
     }
 

@@ -173,15 +173,6 @@ impl Rows {
     pub fn is_joint(&self) -> bool {
         !self.pair_kind.is_empty()
     }
-
-    /// The image tensor of `images`, one CHW block each, in order.
-    fn set_images(&mut self, images: &[Raster]) {
-        self.image = Vec::with_capacity(images.len() * self.chw);
-        for img in images {
-            img.append_chw(&mut self.image);
-        }
-        debug_assert_eq!(self.image.len(), images.len() * self.chw);
-    }
 }
 
 /// Model outputs for `n` rows.
@@ -280,28 +271,66 @@ fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
     type_one_hot(agent.agent_type).ok_or(InferenceError::NotPredicted(agent.id))
 }
 
-/// `f(0), …, f(n - 1)`, the second half computed on a second thread: a
-/// pair's two base images take the time of one where a core is free (a
-/// request alone on the server), and cost one short-lived thread where none
-/// is. Not for overlays: at 0.1 ms an image the thread costs more
-/// than it saves (benches/prepare.rs). The images are independent (each
-/// has its own drawing budget).
-fn on_two_threads<T: Send, E: Send>(n: usize, f: impl Fn(usize) -> Result<T, E> + Sync) -> Result<Vec<T>, E> {
-    let run = |range: std::ops::Range<usize>| range.map(&f).collect::<Result<Vec<T>, E>>();
-    if n < 2 {
-        return run(0..n);
-    }
-    let half = n / 2;
-    std::thread::scope(|s| {
-        let helper = std::thread::Builder::new().spawn_scoped(s, || run(half..n));
-        let mut out = run(0..half)?;
-        match helper {
-            Ok(h) => out.extend(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))?),
-            // No thread to be had: do it here.
-            Err(_) => out.extend(run(half..n)?),
-        }
-        Ok(out)
-    })
+/// Draws an image from each of `items` (with its index) and appends each to
+/// `image` as CHW floats in order, the second half drawn and converted on
+/// a second thread: a pair's two images take the time of one where a core
+/// is free (a request alone on the server), and cost one short-lived thread
+/// where none is. Each thread converts what it drew straight into its part
+/// of `image`, so converting (1.2 MB an image) is neither serial nor a
+/// copy. The images are independent (each has its own drawing budget). On
+/// an error `image` is left as it was.
+fn draw_into<I: Send>(
+    mut items: Vec<I>,
+    chw: usize,
+    image: &mut Vec<f32>,
+    draw: impl Fn(usize, I) -> Result<Raster, RasterError> + Sync,
+) -> Result<Vec<Raster>, InferenceError> {
+    let n = items.len();
+    let start = image.len();
+    image.reserve(n * chw);
+    let spare = &mut image.spare_capacity_mut()[..n * chw];
+    let run = |first: usize, items: Vec<I>, out: &mut [std::mem::MaybeUninit<f32>]| {
+        items
+            .into_iter()
+            .zip(out.chunks_exact_mut(chw))
+            .enumerate()
+            .map(|(i, (item, out))| {
+                let r = draw(first + i, item)?;
+                if r.chw_len() != chw {
+                    return Err(InferenceError::Run(format!("an image of {} values, not {chw}", r.chw_len())));
+                }
+                r.write_chw(out);
+                Ok(r)
+            })
+            .collect::<Result<Vec<Raster>, InferenceError>>()
+    };
+    let images = if n < 2 {
+        run(0, items, spare)?
+    } else {
+        let half = n / 2;
+        let (first, second) = spare.split_at_mut(half * chw);
+        // The second half's job, for the helper or, when no thread is to be
+        // had, for this one: whoever takes it first.
+        let job = std::sync::Mutex::new(Some((items.split_off(half), second)));
+        let take = || job.lock().unwrap_or_else(|e| e.into_inner()).take();
+        std::thread::scope(|s| {
+            let helper = std::thread::Builder::new()
+                .spawn_scoped(s, || take().map(|(items, out)| run(half, items, out)).unwrap_or_else(|| Ok(Vec::new())));
+            let mut out = run(0, items, first)?;
+            if let Ok(h) = helper {
+                out.extend(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))?);
+            }
+            if let Some((items, second)) = take() {
+                out.extend(run(half, items, second)?);
+            }
+            Ok::<_, InferenceError>(out)
+        })?
+    };
+    // SAFETY: `run` returned an image for each of the `n` chunks of `chw`
+    // floats after `start` only after writing that chunk whole.
+    assert_eq!(images.len(), n);
+    unsafe { image.set_len(start + n * chw) };
+    Ok(images)
 }
 
 /// The rasterizer of a model's contract, once its kind is the expected one.
@@ -347,8 +376,9 @@ impl AirSpec {
             rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
         }
-        let images = on_two_threads(agents.len(), |k| self.rasterizer.render_within(scene, agents[k], None, budget))?;
-        rows.set_images(&images);
+        let images = draw_into(agents.to_vec(), rows.chw, &mut rows.image, |_, a| {
+            self.rasterizer.render_within(scene, a, None, budget)
+        })?;
         rows.n = agents.len();
         Ok((rows, images))
     }
@@ -458,21 +488,19 @@ impl JointSpec {
     ) -> Result<Rows, InferenceError> {
         let c = self.rasterizer.config();
         let mut rows = Rows::new(c.height as usize, c.width as usize);
-        let images = match rerasterized {
-            // One thread: at 0.1 ms an overlay, a second costs more than it saves.
+        match rerasterized {
             Some((bases, futures)) => {
                 if bases.len() != 2 {
                     return Err(InferenceError::Run(format!("a pair has 2 base images, got {}", bases.len())));
                 }
-                bases
-                    .into_iter()
-                    .enumerate()
-                    .map(|(k, base)| self.rasterizer.overlay_onto(base, scene, pair[k], futures[1 - k], budget))
-                    .collect::<Result<Vec<_>, _>>()?
+                draw_into(bases, rows.chw, &mut rows.image, |k, base| {
+                    self.rasterizer.overlay_onto(base, scene, pair[k], futures[1 - k], budget)
+                })?
             }
-            None => on_two_threads(2, |k| self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget))?,
+            None => draw_into(vec![0, 1], rows.chw, &mut rows.image, |k, _| {
+                self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget)
+            })?,
         };
-        rows.set_images(&images);
         for k in 0..2 {
             let (a, b) = (pair[k], pair[1 - k]);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
@@ -563,6 +591,53 @@ impl JointSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A 4 x 2 opaque image whose pixel i is (seed + i, 2 seed + i, 255 - seed - i).
+    fn tiny(seed: u8) -> Raster {
+        let mut p = tiny_skia::Pixmap::new(4, 2).unwrap();
+        for (i, px) in p.data_mut().chunks_exact_mut(4).enumerate() {
+            let i = i as u8;
+            px.copy_from_slice(&[seed + i, 2 * seed + i, 255 - seed - i, 255]);
+        }
+        Raster::from_pixmap(p)
+    }
+
+    #[test]
+    fn images_drawn_on_two_threads_land_in_order_after_what_the_tensor_held() {
+        for n in [0usize, 1, 2, 3, 5] {
+            let mut image = vec![-1.0f32; 3];
+            let seeds: Vec<u8> = (0..n as u8).map(|k| 10 * k + 1).collect();
+            let drawn = draw_into(seeds.clone(), 24, &mut image, |k, seed| {
+                assert_eq!(seeds[k], seed, "each item comes with its index");
+                Ok(tiny(seed))
+            })
+            .unwrap();
+            let mut expected = vec![-1.0f32; 3];
+            for &seed in &seeds {
+                expected.extend(tiny(seed).to_chw());
+            }
+            assert_eq!(image, expected, "{n} images");
+            assert_eq!(drawn, seeds.iter().map(|&s| tiny(s)).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn a_failed_image_leaves_the_tensor_as_it_was() {
+        for bad in 0..3 {
+            let mut image = vec![-1.0f32; 3];
+            let err = draw_into(vec![1u8, 2, 3], 24, &mut image, |k, seed| {
+                if k == bad { Err(RasterError::NoSuchAgent(k)) } else { Ok(tiny(seed)) }
+            })
+            .unwrap_err();
+            assert!(err.to_string().contains(&bad.to_string()), "{err}");
+            assert_eq!(image, [-1.0; 3], "image {bad} failed");
+        }
+        // An image of another size than the tensor's is refused, not written.
+        let mut image = Vec::new();
+        let err = draw_into(vec![1u8, 2], 12, &mut image, |_, s| Ok(tiny(s))).unwrap_err();
+        assert!(err.to_string().contains("24 values, not 12"), "{err}");
+        assert!(image.is_empty());
+    }
 
     #[test]
     fn ranked_softmax_ignores_padding_and_sorts() {

@@ -191,10 +191,10 @@ fn chw_buffer_is_planar_rgb_in_unit_range() {
     let chw = img.to_chw();
     let (w, h) = (448usize, 224usize);
     assert_eq!(chw.len(), 3 * w * h);
-    for &(col, row) in &[(112usize, 112usize), (0, 0), (447, 223), (300, 50)] {
+    for (row, col) in (0..h).flat_map(|r| (0..w).map(move |c| (r, c))) {
         let rgb = img.rgb(col as u32, row as u32);
         for c in 0..3 {
-            assert_eq!(chw[c * w * h + row * w + col], f32::from(rgb[c]) / 255.0);
+            assert_eq!(chw[c * w * h + row * w + col], air2_core::raster::unit(rgb[c]), "({col}, {row}) channel {c}");
         }
     }
     assert!(chw.iter().all(|v| (0.0..=1.0).contains(v)));
