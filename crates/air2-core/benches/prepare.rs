@@ -120,6 +120,11 @@ fn bench(c: &mut Criterion) {
         let p = prepare_interaction(&bytes, &air, &joint, &limits, &budget).unwrap();
         let mut g = c.benchmark_group("real-1");
         g.bench_function("decode+validate", |b| b.iter(|| Scene::from_womd_bytes(black_box(&rec), &limits, "s")));
+        // The walk that counts every repeated field before anything is
+        // decoded (scene::wire), part of both decodes.
+        g.bench_function("wire_check", |b| {
+            b.iter(|| air2_core::scene::wire::check_scenario(black_box(&rec), &limits, "s").unwrap())
+        });
         // What a request's scenario costs: the history only (scene::decode).
         g.bench_function("decode+validate_history", |b| {
             b.iter(|| Scene::from_womd_bytes_to(black_box(&rec), Horizon::History, &limits, "s"))

@@ -29,3 +29,4 @@ pub mod scene;
 pub mod spline;
 pub mod tensors;
 pub mod tfrecord;
+pub mod threads;

@@ -272,15 +272,18 @@ fn one_hot(scene: &Scene, a: usize) -> Result<[f32; 3], InferenceError> {
 }
 
 /// Draws an image from each of `items` (with its index) and appends each to
-/// `image` as CHW floats in order, the second half drawn and converted on
-/// a second thread: a pair's two images take the time of one where a core
-/// is free (a request alone on the server), and cost one short-lived thread
-/// where none is. Each thread converts what it drew straight into its part
-/// of `image`, so converting (1.2 MB an image) is neither serial nor a
-/// copy. The images are independent (each has its own drawing budget). On
-/// an error `image` is left as it was.
+/// `image` as CHW floats in order, each converted by the thread that drew
+/// it straight into its part of `image` (converting is 1.2 MB an image, so
+/// it is neither serial nor a copy). With `split`, the second half is
+/// drawn on a second thread ([`crate::threads::join`]): a pair's two base
+/// images take the time of one where a core is free (a request alone on
+/// the server). Not worth it below a few tenths of a millisecond an
+/// image: starting the thread and waking the other core cost ~0.1 ms on
+/// the 2-core VMs measured. The images are independent (each has its own
+/// drawing budget). On an error `image` is left as it was.
 fn draw_into<I: Send>(
     mut items: Vec<I>,
+    split: bool,
     chw: usize,
     image: &mut Vec<f32>,
     draw: impl Fn(usize, I) -> Result<Raster, RasterError> + Sync,
@@ -304,27 +307,16 @@ fn draw_into<I: Send>(
             })
             .collect::<Result<Vec<Raster>, InferenceError>>()
     };
-    let images = if n < 2 {
+    let images = if n < 2 || !split {
         run(0, items, spare)?
     } else {
         let half = n / 2;
         let (first, second) = spare.split_at_mut(half * chw);
-        // The second half's job, for the helper or, when no thread is to be
-        // had, for this one: whoever takes it first.
-        let job = std::sync::Mutex::new(Some((items.split_off(half), second)));
-        let take = || job.lock().unwrap_or_else(|e| e.into_inner()).take();
-        std::thread::scope(|s| {
-            let helper = std::thread::Builder::new()
-                .spawn_scoped(s, || take().map(|(items, out)| run(half, items, out)).unwrap_or_else(|| Ok(Vec::new())));
-            let mut out = run(0, items, first)?;
-            if let Ok(h) = helper {
-                out.extend(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))?);
-            }
-            if let Some((items, second)) = take() {
-                out.extend(run(half, items, second)?);
-            }
-            Ok::<_, InferenceError>(out)
-        })?
+        let rest = items.split_off(half);
+        let (out, more) = crate::threads::join(|| run(0, items, first), || run(half, rest, second));
+        let mut out = out?;
+        out.extend(more?);
+        out
     };
     // SAFETY: `run` returned an image for each of the `n` chunks of `chw`
     // floats after `start` only after writing that chunk whole.
@@ -376,7 +368,7 @@ impl AirSpec {
             rows.agent_type.extend_from_slice(&one_hot(scene, a)?);
             rows.features.extend_from_slice(agent_features(scene, a)?.as_slice());
         }
-        let images = draw_into(agents.to_vec(), rows.chw, &mut rows.image, |_, a| {
+        let images = draw_into(agents.to_vec(), true, rows.chw, &mut rows.image, |_, a| {
             self.rasterizer.render_within(scene, a, None, budget)
         })?;
         rows.n = agents.len();
@@ -493,11 +485,13 @@ impl JointSpec {
                 if bases.len() != 2 {
                     return Err(InferenceError::Run(format!("a pair has 2 base images, got {}", bases.len())));
                 }
-                draw_into(bases, rows.chw, &mut rows.image, |k, base| {
+                // One thread: an overlay and its conversion take ~0.1 ms,
+                // less than a second thread costs (benches/prepare.rs).
+                draw_into(bases, false, rows.chw, &mut rows.image, |k, base| {
                     self.rasterizer.overlay_onto(base, scene, pair[k], futures[1 - k], budget)
                 })?
             }
-            None => draw_into(vec![0, 1], rows.chw, &mut rows.image, |k, _| {
+            None => draw_into(vec![0, 1], true, rows.chw, &mut rows.image, |k, _| {
                 self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget)
             })?,
         };
@@ -604,10 +598,10 @@ mod tests {
 
     #[test]
     fn images_drawn_on_two_threads_land_in_order_after_what_the_tensor_held() {
-        for n in [0usize, 1, 2, 3, 5] {
+        for (n, split) in [0usize, 1, 2, 3, 5].into_iter().flat_map(|n| [(n, false), (n, true)]) {
             let mut image = vec![-1.0f32; 3];
             let seeds: Vec<u8> = (0..n as u8).map(|k| 10 * k + 1).collect();
-            let drawn = draw_into(seeds.clone(), 24, &mut image, |k, seed| {
+            let drawn = draw_into(seeds.clone(), split, 24, &mut image, |k, seed| {
                 assert_eq!(seeds[k], seed, "each item comes with its index");
                 Ok(tiny(seed))
             })
@@ -616,16 +610,16 @@ mod tests {
             for &seed in &seeds {
                 expected.extend(tiny(seed).to_chw());
             }
-            assert_eq!(image, expected, "{n} images");
+            assert_eq!(image, expected, "{n} images, split {split}");
             assert_eq!(drawn, seeds.iter().map(|&s| tiny(s)).collect::<Vec<_>>());
         }
     }
 
     #[test]
     fn a_failed_image_leaves_the_tensor_as_it_was() {
-        for bad in 0..3 {
+        for (bad, split) in (0..3).flat_map(|b| [(b, false), (b, true)]) {
             let mut image = vec![-1.0f32; 3];
-            let err = draw_into(vec![1u8, 2, 3], 24, &mut image, |k, seed| {
+            let err = draw_into(vec![1u8, 2, 3], split, 24, &mut image, |k, seed| {
                 if k == bad { Err(RasterError::NoSuchAgent(k)) } else { Ok(tiny(seed)) }
             })
             .unwrap_err();
@@ -634,7 +628,7 @@ mod tests {
         }
         // An image of another size than the tensor's is refused, not written.
         let mut image = Vec::new();
-        let err = draw_into(vec![1u8, 2], 12, &mut image, |_, s| Ok(tiny(s))).unwrap_err();
+        let err = draw_into(vec![1u8, 2], true, 12, &mut image, |_, s| Ok(tiny(s))).unwrap_err();
         assert!(err.to_string().contains("24 values, not 12"), "{err}");
         assert!(image.is_empty());
     }
