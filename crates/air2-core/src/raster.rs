@@ -769,18 +769,22 @@ fn clipped_area(cols: (f32, f32), rows: (f32, f32), w: u32, h: u32) -> u64 {
 /// The agent layer is premultiplied on transparent black, so its RGB is
 /// exactly what AIR's layer drawn on a black canvas holds. Not inlined: in
 /// the metered drawing around it this loop compiled a third slower.
+///
+/// A pixel at a time as one little-endian word (R, G, B, A from the low
+/// byte), with a mask of its non-zero RGB bytes: no branch per pixel, so it
+/// compiles to vector code (the per-byte version was ~5% of a base image).
 #[inline(never)]
 fn replace_where_drawn(road: &mut [u8], agents: &[u8]) {
-    for (r, a) in road.chunks_exact_mut(4).zip(agents.chunks_exact(4)) {
-        // Premultiplied: zero alpha means all channels are zero.
-        if a[3] == 0 {
-            continue;
-        }
-        for c in 0..3 {
-            if a[c] != 0 {
-                r[c] = a[c];
-            }
-        }
+    let (road, _) = road.as_chunks_mut::<4>();
+    let (agents, _) = agents.as_chunks::<4>();
+    for (r, a) in road.iter_mut().zip(agents) {
+        let (rv, av) = (u32::from_le_bytes(*r), u32::from_le_bytes(*a));
+        // The high bit of each byte: that byte of `av` is not zero (its low
+        // seven bits carry into it, or it was set); no carry crosses bytes.
+        let nonzero = ((av & 0x7f7f_7f7f).wrapping_add(0x7f7f_7f7f) | av) & 0x8080_8080;
+        // 0xff on each such byte of R, G and B; the road's alpha stays.
+        let mask = (nonzero >> 7).wrapping_mul(0xff) & 0x00ff_ffff;
+        *r = ((rv & !mask) | (av & mask)).to_le_bytes();
     }
 }
 
@@ -809,6 +813,24 @@ fn add_box(pb: &mut PathBuilder, view: &View, s: &State, k: f32) {
 fn floor_i32(y: f32) -> i32 {
     let t = y as i32;
     if (t as f32) > y { t.saturating_sub(1) } else { t }
+}
+
+/// `x.round() as i32` (half away from zero, saturating, NaN to 0) without
+/// the libm call, for the same reason as [`floor_i32`]: truncation, then
+/// one step away from zero where the part cut off is half or more. That
+/// part is exact: below 2^23 a float minus its truncation loses no bits,
+/// and from there on every float is an integer.
+#[inline(always)]
+fn round_i32(x: f32) -> i32 {
+    let t = x as i32;
+    let cut = x - t as f32;
+    if cut >= 0.5 {
+        t.saturating_add(1)
+    } else if cut <= -0.5 {
+        t.saturating_sub(1)
+    } else {
+        t
+    }
 }
 
 /// Whether a segment's bounds touch the image (grown by `pad`).
@@ -867,7 +889,7 @@ impl LinePainter<'_, '_, '_> {
             std::mem::swap(&mut x0, &mut x1);
             std::mem::swap(&mut y0, &mut y1);
         }
-        let (mut from, mut to) = (x0.round() as i32, x1.round() as i32);
+        let (mut from, mut to) = (round_i32(x0), round_i32(x1));
         if !with_end {
             // After the swap the end point is the left end when reversed.
             if reversed { from = from.saturating_add(1) } else { to = to.saturating_sub(1) }
@@ -958,7 +980,7 @@ impl LinePainter<'_, '_, '_> {
             self.segment(s, e, !closing)?;
         } else if let (1, Some(p)) = (count, first) {
             self.meter.charge(1)?;
-            self.plot(p.0.round() as i32, p.1.round() as i32, 1.0);
+            self.plot(round_i32(p.0), round_i32(p.1), 1.0);
         }
         Ok(())
     }
@@ -1015,6 +1037,75 @@ mod tests {
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    #[test]
+    fn rounding_without_libm_is_rounding() {
+        let mut state = 7u64;
+        let mut cases: Vec<f32> = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            -2.5,
+            0.49999997,
+            -0.49999997,
+            8388607.5,
+            8388608.0,
+            2147483520.0,
+            2147483648.0,
+            -2147483648.0,
+            3e9,
+            -3e9,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+            1e-40,
+        ];
+        for _ in 0..200_000 {
+            // Every kind of float: random bit patterns, and pixel-sized values.
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            cases.push(f32::from_bits((state >> 32) as u32));
+            cases.push(((state >> 11) as f64 / (1u64 << 53) as f64 * 4000.0 - 2000.0) as f32);
+        }
+        for x in cases {
+            assert_eq!(round_i32(x), x.round() as i32, "{x:e} ({:#x})", x.to_bits());
+        }
+    }
+
+    #[test]
+    fn the_agent_layer_replaces_the_road_per_channel_where_it_is_not_zero() {
+        // The per-byte rule. (The loop this replaced also skipped pixels of
+        // zero alpha, which in a premultiplied layer hold zeros only.)
+        fn reference(road: &mut [u8], agents: &[u8]) {
+            for (r, a) in road.chunks_exact_mut(4).zip(agents.chunks_exact(4)) {
+                for c in 0..3 {
+                    if a[c] != 0 {
+                        r[c] = a[c];
+                    }
+                }
+            }
+        }
+        let mut state = 11u64;
+        let mut byte = |zero_every: u64| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            if (state >> 40) % zero_every == 0 { 0 } else { (state >> 33) as u8 }
+        };
+        let n = 4 * 5000;
+        let road: Vec<u8> = (0..n).map(|i| if i % 4 == 3 { 255 } else { byte(5) }).collect();
+        let mut agents: Vec<u8> = (0..n).map(|_| byte(2)).collect();
+        agents[..8].copy_from_slice(&[0x80, 0x01, 0x7f, 0x00, 0xff, 0x00, 0x00, 0x01]);
+        let (mut want, mut got) = (road.clone(), road.clone());
+        reference(&mut want, &agents);
+        replace_where_drawn(&mut got, &agents);
+        assert_eq!(got, want);
+        assert!(got.chunks_exact(4).all(|p| p[3] == 255), "the road stays opaque");
     }
 
     #[test]
