@@ -1095,7 +1095,7 @@ mod tests {
         let mut state = 11u64;
         let mut byte = |zero_every: u64| {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            if (state >> 40) % zero_every == 0 { 0 } else { (state >> 33) as u8 }
+            if (state >> 40).is_multiple_of(zero_every) { 0 } else { (state >> 33) as u8 }
         };
         let n = 4 * 5000;
         let road: Vec<u8> = (0..n).map(|i| if i % 4 == 3 { 255 } else { byte(5) }).collect();
