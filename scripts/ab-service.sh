@@ -13,8 +13,14 @@
 #
 # To build the "before" binary: git worktree add /tmp/before REV &&
 # (cd /tmp/before && cargo build --release) && cp /tmp/before/target/release/air2 /tmp/air2-before
+# A copied binary finds ONNX Runtime in the build folder it was built in, or
+# next to itself: keep that folder, or copy target/release/build/air2-*/out/
+# onnxruntime/libonnxruntime.so.* beside it (or set ORT_DYLIB_PATH).
 set -euo pipefail
-[ $# -ge 5 ] || { sed -n 2,16p "$0"; exit 2; }
+[ $# -ge 5 ] || { sed -n 2,18p "$0"; exit 2; }
+# A server left behind would hold the port for the next run.
+server=
+trap '[ -n "$server" ] && kill "$server" 2>/dev/null; true' EXIT
 SCEN=$1; SECS=$2; CONC=$3; shift 3
 PORT=${PORT:-50077}; MPORT=${MPORT:-9177}
 stage_sums() { curl -s 127.0.0.1:$MPORT/metrics | grep '^air2_stage_duration_seconds_sum' | tr '\n' ' '; }
@@ -41,7 +47,7 @@ ms = {k: round(1000 * (a[k] - b.get(k, 0)) / n, 2) for k in ("prepare", "reraste
 print(json.dumps({"rep": int(rep), "bin": binary, "c": int(c), "p50_ms": d["latency_ms"]["p50"],
                   "rps": round(d["throughput_rps"], 1), "errors": d["errors"], "stage_ms": ms}))
 PY
-      kill $server; wait $server 2>/dev/null || true
+      kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true; server=
     done
   done
 done
