@@ -489,6 +489,11 @@ async fn one_connection_past_the_queue_is_shed_not_held_in_the_client() {
         assert_eq!(cfg.warnings().is_empty(), want_shed, "{streams} streams: {:?}", cfg.warnings());
         let server = start(cfg).await;
         let client = server.client().await; // one channel: one HTTP/2 connection
+        // One call first, as a planner's long-lived channel has made: until
+        // the client has the server's SETTINGS it does not know the stream
+        // limit, and streams it opens past it are reset (REFUSED_STREAM,
+        // UNAVAILABLE here), which is not what this test is about.
+        client.clone().predict_interaction(womd_request(&record)).await.expect("the first call is served");
         let (mut ok, mut shed) = (0, 0);
         for r in wave(&client, &record, 16).await {
             match r {
