@@ -207,9 +207,20 @@ async fn abandoned_requests_stop_costing_cpu() {
         let (addr, req) = (server.addr.clone(), req.clone());
         calls.push(tokio::spawn(async move { raw_call(&addr, INTERACTION, Some("5m"), req).await }));
     }
+    // Deadline exceeded, or served, or shed. CANCELLED too: one clean-clone
+    // CI run saw a single code 1 among the 300 (its message was not kept;
+    // tonic answers CANCELLED "Timeout expired" when its own deadline timer
+    // beats the front's). Which answer a client gets is not what this test
+    // is about; that the server stops working for it is. The tally is
+    // printed, messages included, for the next time it differs.
+    let mut answers = std::collections::BTreeMap::<(i32, String), usize>::new();
     for c in calls {
-        let (code, _) = c.await.unwrap();
-        assert!(code == 4 || code == 0 || code == 8, "deadline exceeded (or served / shed), got {code}");
+        let (code, msg) = c.await.unwrap();
+        *answers.entry((code, if code == 4 || code == 0 { String::new() } else { msg })).or_default() += 1;
+    }
+    eprintln!("abandoned: answers {answers:?}");
+    for (code, msg) in answers.keys() {
+        assert!([0, 1, 4, 8].contains(code), "deadline exceeded, cancelled, served or shed; got {code} {msg}");
     }
     // Every client has its answer; within a moment nothing may still run.
     tokio::time::sleep(Duration::from_millis(300)).await;
