@@ -208,11 +208,12 @@ async fn abandoned_requests_stop_costing_cpu() {
         calls.push(tokio::spawn(async move { raw_call(&addr, INTERACTION, Some("5m"), req).await }));
     }
     // Deadline exceeded, or served, or shed. CANCELLED too: one clean-clone
-    // CI run saw a single code 1 among the 300 (its message was not kept;
-    // tonic answers CANCELLED "Timeout expired" when its own deadline timer
-    // beats the front's). Which answer a client gets is not what this test
-    // is about; that the server stops working for it is. The tally is
-    // printed, messages included, for the next time it differs.
+    // CI run saw a single code 1 among the 300, its message not kept and its
+    // cause not established (tonic's own timer answers CANCELLED "Timeout
+    // expired", but by the code the front's fires first). Which answer a
+    // client gets is not what this test is about; that the server stops
+    // working for it is. The tally is printed, messages included, for the
+    // next time it differs.
     let mut answers = std::collections::BTreeMap::<(i32, String), usize>::new();
     for c in calls {
         let (code, msg) = c.await.unwrap();

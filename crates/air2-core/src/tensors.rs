@@ -491,8 +491,8 @@ impl JointSpec {
                     self.rasterizer.overlay_onto(base, scene, pair[k], futures[1 - k], budget)
                 })?
             }
-            None => draw_into(vec![0, 1], true, rows.chw, &mut rows.image, |k, _| {
-                self.rasterizer.render_within(scene, pair[k], Some(pair[1 - k]), budget)
+            None => draw_into(pair.to_vec(), true, rows.chw, &mut rows.image, |k, a| {
+                self.rasterizer.render_within(scene, a, Some(pair[1 - k]), budget)
             })?,
         };
         for k in 0..2 {
