@@ -145,8 +145,8 @@ fn output_is_deterministic_for_a_seed() {
 /// one that rounds differently may write other bytes.
 #[test]
 fn simulated_bytes_are_unchanged() {
-    const TFRECORD_SHA256: &str = "ff549330f5fb565093b974afcd3dafe1a97b4ad802ef57df1dfc74539e7164a3";
-    const SUMMARY_SHA256: &str = "96e9d761b6343679f95f42d3f110a3e38c0ab9d067066fae66f713347a29c98f";
+    const TFRECORD_SHA256: &str = "9f2aef8ca8a2a3a2162803a1f207c9b2f49667d795ad0b9c83d11f37cff21bae";
+    const SUMMARY_SHA256: &str = "38e8d97757d2998cd63def1879c08a0def1dd66ebf0a20b48eb9082fdc135914";
     let dir = tempfile::tempdir().unwrap();
     let summary = dir.path().join("sim.jsonl");
     let (bytes, _) = simulate(dir.path(), "sim.tfrecord", 100, 5, &["--summary", summary.to_str().unwrap()]);
@@ -174,10 +174,11 @@ fn stats_show_correlated_outcomes_and_the_pair_type_mix() {
     assert!((0.25..0.75).contains(&f("p_a_goes")), "{all}");
     assert!((0.25..0.85).contains(&f("p_b_goes")), "{all}");
     // ... while, where the pair resolves a conflict, the joint is far from
-    // the product of the marginals: both-go and both-wait are rare.
+    // the product of the marginals: both-go and both-wait are rarer than if
+    // independent (both-go less so since merging yielders keep going).
     let conflicts = &stats["all_conflicts"];
     let g = |k: &str| conflicts[k].as_f64().unwrap();
-    assert!(g("p_both_go") < 0.5 * g("p_both_go_if_independent"), "{conflicts}");
+    assert!(g("p_both_go") < 0.8 * g("p_both_go_if_independent"), "{conflicts}");
     assert!(g("p_both_wait") < 0.5 * g("p_both_wait_if_independent"), "{conflicts}");
     // Following is correlated the other way: the follower waits with the leader.
     let follow = &stats["following"];
@@ -206,6 +207,11 @@ struct Realism {
     slowing_down: f64,
     /// Heading changed by more than 30 degrees over 8 s (moving > 3 m).
     turning: f64,
+    /// Median over pair agents moving at 2 m/s or more of the 8 s progress
+    /// along the current heading over constant velocity's (speed x 8 s).
+    progress_over_constant_velocity: f64,
+    /// Share of those that get more than 1.2 times as far (speeding up hard).
+    progress_beyond_constant_velocity: f64,
     /// Pair agent more than 5 m from any lane point at the current step.
     pair_off_map: f64,
     /// Share of all agents at the current step more than 5 m from a lane.
@@ -227,7 +233,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn realism(scenarios: &[Scenario]) -> Realism {
     use air2_core::proto::waymo::map_feature::FeatureData;
     let mut r = Realism::default();
-    let (mut agents, mut map_points, mut jitter) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut agents, mut map_points, mut jitter, mut progress) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut slow, mut up, mut down, mut turn, mut off, mut all, mut all_off) = (0, 0, 0, 0, 0, 0, 0);
     for s in scenarios {
         let mut lane_pts = Vec::new();
@@ -282,6 +288,11 @@ fn realism(scenarios: &[Scenario]) -> Realism {
                 .rem_euclid(std::f64::consts::TAU)
                 - std::f64::consts::PI;
             turn += usize::from(d > 3.0 && dh.abs() > 30f64.to_radians());
+            if v0 >= 2.0 {
+                let h = f64::from(a.heading());
+                let along = (b.center_x() - a.center_x()) * h.cos() + (b.center_y() - a.center_y()) * h.sin();
+                progress.push(along / (v0 * 8.0));
+            }
             off += usize::from(off_lanes(a.center_x(), a.center_y()));
             for k in 1..91 {
                 let (p, c) = (&t.states[k - 1], &t.states[k]);
@@ -296,6 +307,8 @@ fn realism(scenarios: &[Scenario]) -> Realism {
     r.speeding_up = up as f64 / n;
     r.slowing_down = down as f64 / n;
     r.turning = turn as f64 / n;
+    r.progress_beyond_constant_velocity = progress.iter().filter(|&&p| p > 1.2).count() as f64 / progress.len() as f64;
+    r.progress_over_constant_velocity = median(progress);
     r.pair_off_map = off as f64 / n;
     r.agents_off_lanes = all_off as f64 / all as f64;
     r.median_agents = median(agents);
@@ -307,7 +320,8 @@ fn realism(scenarios: &[Scenario]) -> Realism {
 /// The simulator's scenes look like real traffic in the ways that matter
 /// for transfer (ranges around what real WOMD scenes measure): many pair
 /// agents stand or creep at the current step and pull away later, turns are
-/// common, speeds change, scenes are crowded with parked cars and
+/// common, speeds change (but moving agents end near constant velocity's
+/// guess, as real ones do), scenes are crowded with parked cars and
 /// pedestrians off the lanes, maps are dense, some maps are cut off before a
 /// pair agent, noise is small and smooth, and background tracks have the odd
 /// perception glitch (never the pair's).
@@ -322,6 +336,13 @@ fn scenes_have_real_traffic_statistics() {
     assert!((0.15..0.55).contains(&r.speeding_up), "{r:?}");
     assert!((0.1..0.45).contains(&r.slowing_down), "{r:?}");
     assert!((0.14..0.4).contains(&r.turning), "{r:?}");
+    // Real pair agents end about where constant velocity puts them
+    // (real-dev-62: median 0.99), a quarter of them well beyond (0.26);
+    // the simulator's once fell short (median 0.74 here) and seldom pulled
+    // away (0.05): yielders stopped dead in every merge and lane change,
+    // and nobody started slow and sped up.
+    assert!((0.85..1.15).contains(&r.progress_over_constant_velocity), "{r:?}");
+    assert!((0.12..0.4).contains(&r.progress_beyond_constant_velocity), "{r:?}");
     // A few in a hundred maps are cut off before a pair agent (real-dev-62: none by this measure, random-64: some).
     assert!(r.pair_off_map > 0.0 && r.pair_off_map < 0.1, "{r:?}");
     assert!((0.25..0.7).contains(&r.agents_off_lanes), "{r:?}");
@@ -329,4 +350,42 @@ fn scenes_have_real_traffic_statistics() {
     assert!((10_000.0..30_000.0).contains(&r.median_map_points), "{r:?}");
     assert!(r.standing_jitter > 0.001 && r.standing_jitter < 0.03, "{r:?}");
     assert!(r.glitches_background > 0 && r.glitches_pair == 0, "{r:?}");
+}
+
+/// In a lane change or a merge the agent that yields slots in behind the
+/// other and keeps going, as drivers do; it does not stop dead until the
+/// other has cleared the whole side-by-side stretch (which the simulator once
+/// did in most of these scenes, and which no real motorway shows).
+#[test]
+fn yielding_in_a_merge_or_lane_change_slows_but_does_not_stop() {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("summary.jsonl");
+    simulate(dir.path(), "m.tfrecord", 300, 47, &["--summary", summary.to_str().unwrap()]);
+    let scenarios = read_scenarios(dir.path().join("m.tfrecord")).unwrap();
+    let templates: Vec<String> = std::fs::read_to_string(&summary)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["template"].as_str().unwrap().to_string())
+        .collect();
+    let speed = |st: &air2::proto::waymo::ObjectState| f64::from(st.velocity_x()).hypot(f64::from(st.velocity_y()));
+    let (mut scenes, mut stopped) = (0, 0);
+    for (s, t) in scenarios.iter().zip(&templates) {
+        if t != "lane_change" && t != "merge" {
+            continue;
+        }
+        scenes += 1;
+        let stops = s.objects_of_interest.iter().any(|&id| {
+            let track = s.tracks.iter().find(|t| t.id() == id).unwrap();
+            let now = speed(&track.states[10]);
+            let slowest = track.states[10..].iter().filter(|st| st.valid()).map(speed).fold(f64::INFINITY, f64::min);
+            now >= 3.0 && slowest < 1.0
+        });
+        stopped += usize::from(stops);
+    }
+    assert!(scenes >= 20, "only {scenes} lane-change or merge scenes");
+    // The simulator before the fix stopped a pair agent in 11 or more of these 37.
+    assert!(
+        (stopped as f64) < 0.2 * scenes as f64,
+        "{stopped} of {scenes} merge or lane-change scenes stop a pair agent"
+    );
 }

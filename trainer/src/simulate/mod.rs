@@ -204,14 +204,33 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
     };
     let Pair { a, b, green_at, yellow_at, queue_behind } = situation.pair(rng, &layout, &mut gap)?;
     let mut agents = vec![a, b];
-    // The pair must be on the map for all 91 steps.
-    if agents.iter().any(|a| a.s < 0.0 || a.s + a.v.max(a.v_desired) * 9.5 + a.length > a.path.length()) {
+    // Pulling away: a real pair agent moving at 2-6 m/s now speeds up hard
+    // more often than not (out of a turn, off a stop, into a gap). Here
+    // some pair vehicles start well below their speed and accelerate
+    // through the current step; the template's timing then moves with them.
+    for a in agents.iter_mut() {
+        if a.kind == Kind::Vehicle && a.v > 1.0 && rng.random_bool(0.45) {
+            a.v *= rng.random_range(0.15..0.5);
+        }
+    }
+    // The current step is not always just before the pair's moment: in a
+    // third of the scenes the world runs up to 3 s first and that lead is
+    // cut off, so the interaction is under way or over now (a yielder
+    // pulling away, a queue moving off). Real pair agents accelerate hard
+    // about three times as often as the simulator's did without it
+    // (docs/sim-vs-real.md).
+    let lead = if rng.random_bool(0.35) { rng.random_range(1..=traffic::MAX_LEAD_STEPS) } else { 0 };
+    // The pair must be on the map for all 91 steps after the lead.
+    let horizon = 9.5 + lead as f64 * traffic::DT;
+    if agents.iter().any(|a| a.s < 0.0 || a.s + a.v.max(a.v_desired) * horizon + a.length > a.path.length()) {
         return None;
     }
-    // Gentle changes of desired speed (most real futures are not at one speed).
+    // Gentle changes of desired speed (most real futures are not at one
+    // speed), more often up than down: real pair agents end 8 s ahead about
+    // where constant velocity puts them, or further (docs/sim-vs-real.md).
     for a in agents.iter_mut() {
-        if a.retarget.is_none() && a.kind != Kind::Pedestrian && rng.random_bool(0.45) {
-            a.retarget = Some((rng.random_range(12..70), a.v_desired * rng.random_range(0.75..1.5)));
+        if a.retarget.is_none() && a.kind != Kind::Pedestrian && rng.random_bool(0.6) {
+            a.retarget = Some((rng.random_range(12..70), a.v_desired * rng.random_range(0.85..1.7)));
         }
     }
     if let Some(route) = &queue_behind {
@@ -223,14 +242,21 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
     for a in agents.iter_mut().skip(2) {
         a.a_max *= rng.random_range(0.75..1.3);
     }
+    // Drivers differ in how hard they accelerate, the pair's too.
+    for a in agents.iter_mut().take(2) {
+        a.a_max *= rng.random_range(0.8..1.6);
+    }
     let pair_gap = situation.gap_acceptance().then_some(gap);
     let conflicts = conflicts(&agents, pair_gap.as_ref());
     if pair_gap.is_some() && !conflicts.iter().any(|c| c.pair.is_some()) {
         return None;
     }
     let signal_go = signals(&layout, &agents[0], green_at, yellow_at);
-    let mut world = World { agents, conflicts, signal_go, pair: [0, 1], decision: Default::default() };
-    world.run(rng);
+    let mut world = World { agents, conflicts, signal_go, pair: [0, 1], decision: Default::default(), current: CURRENT + lead };
+    world.run(rng, STEPS + lead);
+    for a in world.agents.iter_mut() {
+        a.states.drain(..lead);
+    }
     // Physics: no two boxes may overlap at any step; and the pair is there throughout.
     let agents = &world.agents;
     if boxes_ever_overlap(agents) || agents[..2].iter().any(|a| a.states.iter().any(|s| s.is_none())) {
@@ -346,6 +372,7 @@ fn conflicts(agents: &[Agent], pair_gap: Option<&GapAcceptance>) -> Vec<Conflict
             if let Some(zones) = conflict_zone(a, b, reach(a), reach(b)) {
                 conflicts.push(Conflict {
                     agents: [i, j],
+                    merging: traffic::merging(a, b, zones),
                     zones,
                     first: None,
                     pair: pair_gap.filter(|_| (i, j) == (0, 1)).cloned(),

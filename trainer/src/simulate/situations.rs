@@ -463,8 +463,10 @@ impl Situation for Following {
         a.s = b.s - (a.length + b.length) / 2.0 - v * rng.random_range(1.6..3.0) - 2.0;
         let (mut green_at, mut yellow_at, mut queue_behind) = (None, None, None);
         if junction && rng.random_bool(0.65) {
-            // Both queued at a red light that turns green.
-            green_at = Some(rng.random_range(0.3..4.0));
+            // Both queued at a red light that turns green: soon, or
+            // (a third of the time) in the last second, so that the
+            // queue is pulling away now.
+            green_at = Some(rng.random_range(-0.9..4.0));
             let stop = r.stop_at.unwrap_or(lead_s + 10.0);
             b.v = 0.0;
             a.v = 0.0;

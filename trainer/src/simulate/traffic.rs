@@ -14,6 +14,10 @@ use rand_distr::{Distribution, Normal};
 use super::geometry::{P2, Path};
 
 pub const STEPS: usize = 91;
+/// Steps the world may run before a scenario's first step (see
+/// `simulate::attempt_one`): the interaction is then under way or over at
+/// the current step.
+pub const MAX_LEAD_STEPS: usize = 30;
 pub const DT: f64 = 0.1;
 /// Accelerations are clamped to this (m/s²), the physical limit.
 pub const MAX_BRAKE: f64 = 6.0;
@@ -158,6 +162,18 @@ pub struct Conflict {
     pub pair: Option<GapAcceptance>,
     pub hesitate_until: usize,
     pub decided_at: Option<usize>,
+    /// The paths meet going the same way (a merge or a lane change): the one
+    /// that yields slots in behind the other instead of stopping until it has
+    /// cleared the whole (long, side-by-side) zone.
+    pub merging: bool,
+}
+
+/// Whether two agents' paths go the same way (within 45 degrees) through
+/// their conflict zones.
+pub fn merging(a: &Agent, b: &Agent, zones: [(f64, f64); 2]) -> bool {
+    let mid = |z: (f64, f64)| (z.0 + z.1) / 2.0;
+    let d = super::geometry::wrap(a.path.heading(mid(zones[0])) - b.path.heading(mid(zones[1])));
+    d.abs() < std::f64::consts::FRAC_PI_4
 }
 
 /// What happened to the pair's conflict.
@@ -171,7 +187,8 @@ pub struct PairDecision {
 
 /// The stretch of its path an agent can cover in the scenario.
 pub fn reach(x: &Agent) -> (f64, f64) {
-    ((x.s - x.length).max(0.0), (x.s + x.v_desired.max(x.v) * 9.5 + 15.0).min(x.path.length()))
+    let horizon = 9.5 + MAX_LEAD_STEPS as f64 * DT;
+    ((x.s - x.length).max(0.0), (x.s + x.v_desired.max(x.v) * horizon + 15.0).min(x.path.length()))
 }
 
 /// Finds where two agents' paths, within the given stretches, come close
@@ -224,16 +241,20 @@ pub struct World {
     pub signal_go: Box<dyn Fn(usize, i64) -> (bool, bool)>,
     pub pair: [usize; 2],
     pub decision: PairDecision,
+    /// The run's step that becomes the scenario's current step.
+    pub current: usize,
 }
 
 impl World {
     /// Runs the 91 steps; states are recorded before each move.
-    pub fn run(&mut self, rng: &mut ChaCha8Rng) {
+    /// Runs `steps` steps from the placement (the scenario's steps plus a
+    /// lead the caller cuts off again).
+    pub fn run(&mut self, rng: &mut ChaCha8Rng, steps: usize) {
         for a in self.agents.iter_mut().filter(|a| a.kind != Kind::Pedestrian && !a.parked) {
             let n = (a.path.length() / 2.0) as usize + 2;
             a.curve_cap = (0..n).map(|k| (2.5 / a.path.curvature(k as f64 * 2.0).max(1e-4)).sqrt()).collect();
         }
-        for t in 0..STEPS {
+        for t in 0..steps {
             for a in self.agents.iter_mut() {
                 let state = a.active(t).then(|| {
                     let (p, h) = a.position();
@@ -447,12 +468,20 @@ impl World {
             let other = c.agents[1 - k];
             let zone = c.zones[k];
             let blocked = (first != k && !self.cleared(other, c.zones[1 - k])) || (first == k && t < c.hesitate_until);
-            if blocked && front < zone.0 + 0.5 {
+            if blocked && c.merging && first != k {
+                // Follow the other as if it were ahead on this path, once it
+                // is past the zone's start; until then wait at the start.
+                let o = &self.agents[other];
+                let along = zone.0 + (o.s - c.zones[1 - k].0) - (a.length + o.length) / 2.0 - a.s;
+                let at_start = zone.0 - front - 0.5;
+                let (gap, dv) = if along > at_start { (along, a.v - o.v) } else { (at_start, a.v) };
+                constrain(gap, dv, Some(other) == partner);
+            } else if blocked && front < zone.0 + 0.5 {
                 constrain(zone.0 - front - 0.5, a.v, Some(other) == partner);
             }
         }
         let acc = acc.clamp(-MAX_BRAKE, a.a_max);
-        if t >= 10 && partner.is_some() && pair_acc < free - 0.5 && pair_acc <= acc + 1e-9 {
+        if t >= self.current && partner.is_some() && pair_acc < free - 0.5 && pair_acc <= acc + 1e-9 {
             self.agents[i].pair_binding_steps += 1;
         }
         // Stop sign: released after a full stop of 1 s at the line.
