@@ -252,7 +252,8 @@ fn attempt_one(rng: &mut ChaCha8Rng, template: Template, class: Kind, index: u64
         return None;
     }
     let signal_go = signals(&layout, &agents[0], green_at, yellow_at);
-    let mut world = World { agents, conflicts, signal_go, pair: [0, 1], decision: Default::default(), current: CURRENT + lead };
+    let mut world =
+        World { agents, conflicts, signal_go, pair: [0, 1], decision: Default::default(), current: CURRENT + lead };
     world.run(rng, STEPS + lead);
     for a in world.agents.iter_mut() {
         a.states.drain(..lead);
