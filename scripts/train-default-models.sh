@@ -20,6 +20,10 @@ VERSION=${VERSION:-interim}
 W_CLS=${W_CLS:-60}
 # Shrinkage of AIR²'s interaction logits (trainer/src/joint.rs, w_interaction).
 W_INT=${W_INT:-0}
+# AIR² trains its joint heads only, on top of the AIR model's backbone
+# (freeze_backbone): fine-tuning the backbone on simulated pairs halved the
+# real-traffic mAP (models/README.md, "What changed the real-traffic score").
+FREEZE_BACKBONE=${FREEZE_BACKBONE:-true}
 # Collision penalties the calibration may choose from (1 = off, 0 = a joint
 # mode whose boxes overlap is dropped). 0 alone: it scored best on held-out
 # simulator scenes, random-64 and real-dev-62 alike, while the validation
@@ -72,6 +76,7 @@ steps = $AIR2_STEPS
 seed = $SEED
 w_cls = $W_CLS
 w_interaction = $W_INT
+freeze_backbone = $FREEZE_BACKBONE
 TOML
 step $T train-air2 --config "$WORK/joint.toml"
 step $T simulate --scenarios "$VALIDATION_SCENES" --seed "$VALIDATION_SEED" --out "$WORK/data/validation.tfrecord"

@@ -27,7 +27,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use burn::module::Module;
 use burn::nn::{Dropout, DropoutConfig, Initializer, Linear, LinearConfig};
-use burn::optim::AdamWConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::activation::{log_softmax, relu};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -249,6 +249,12 @@ pub struct Air2Config {
     /// Weight of the penalty on the squared interaction logits (`Weights::w_int`).
     #[serde(default)]
     pub w_interaction: f32,
+    /// Train the joint heads only: the backbone (marginal logits and
+    /// trajectories) stays the AIR run's. Fine-tuning it on simulated pairs
+    /// halved the real-traffic mAP (models/README.md, "What changed the
+    /// real-traffic score").
+    #[serde(default)]
+    pub freeze_backbone: bool,
     #[serde(default)]
     pub seed: u64,
     #[serde(default = "crate::train::default_checkpoint")]
@@ -360,6 +366,7 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
             );
             air2_loss(&o, &b, &weights).into()
         });
+        let grads = if cfg.freeze_backbone { without_backbone(&model, grads) } else { grads };
         let lr = learning_rate(cfg.learning_rate, cfg.warmup_steps, cfg.steps, step);
         model = optim.step(lr, model, grads);
         if !v[0].is_finite() {
@@ -390,6 +397,22 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
         bail!("exported model differs from burn by {diff} (> 1e-4)");
     }
     Ok(path)
+}
+
+/// `grads` less the AIR backbone's, so that the optimizer step moves the
+/// joint heads only (AdamW leaves a parameter without a gradient as it is,
+/// weight decay included). The backbone's gradients are still computed:
+/// detaching its outputs instead leaves burn 0.22 an autodiff graph no
+/// backward pass frees, and the process grew by ~100 MB a step.
+fn without_backbone(model: &Air2Net, mut grads: GradientsParams) -> GradientsParams {
+    struct Drop<'a>(&'a mut GradientsParams);
+    impl burn::module::ModuleVisitor for Drop<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            let _ = self.0.remove::<D>(p.id);
+        }
+    }
+    model.air.visit(&mut Drop(&mut grads));
+    grads
 }
 
 /// The largest difference between burn's and ONNX Runtime's joint logits

@@ -122,6 +122,50 @@ fn simulate_to_onnx_in_miniature() {
     let peds = meta.anchors.pedestrian.count();
     assert!(joint[peds] < -1e8 && joint[0].is_finite() && joint[0] > -1e8);
 
+    // freeze_backbone: the heads learn, the backbone stays the AIR model's
+    // (same marginal logits and trajectories), where the unfrozen run moves it.
+    std::fs::write(
+        d("frozen.toml"),
+        std::fs::read_to_string(d("joint.toml")).unwrap().replace(&d("joint"), &d("frozen"))
+            + "learning_rate = 0.01\nfreeze_backbone = true\n",
+    )
+    .unwrap();
+    let frozen_path = run(&["train-air2", "--config", &d("frozen.toml")]);
+    let outputs_of = |path: &str, air2: bool| {
+        let bytes = std::fs::read(path.trim()).unwrap();
+        let mut s = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
+        let n = meta.features.len();
+        let image = ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.3f32; 3 * h * w])).unwrap();
+        let features = ort::value::Tensor::from_array(([1usize, n], vec![0.2f32; n])).unwrap();
+        let agent_type = ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap();
+        let out = if air2 {
+            s.run(ort::inputs![
+                io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type,
+                io::PARTNER_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
+                io::PAIR_KIND => ort::value::Tensor::from_array(([1usize, 4], vec![1.0f32, 0.0, 0.0, 0.0])).unwrap(),
+            ])
+        } else {
+            s.run(ort::inputs![io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type])
+        }
+        .unwrap();
+        let get = |k: &str| out[k].try_extract_tensor::<f32>().unwrap().1.to_vec();
+        (get(io::LOGITS), get(io::TRAJECTORIES), if air2 { get(io::JOINT_LOGITS) } else { Vec::new() })
+    };
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let (air_logits, air_traj, _) = outputs_of(&model_path, false);
+    let (f_logits, f_traj, f_joint) = outputs_of(&frozen_path, true);
+    let (u_logits, _, _) = outputs_of(&joint_path, true);
+    assert!(max_diff(&air_logits, &f_logits) < 1e-5, "frozen backbone: the AIR's logits");
+    assert!(max_diff(&air_traj, &f_traj) < 1e-4, "frozen backbone: the AIR's trajectories");
+    assert!(max_diff(&air_logits, &u_logits) > 1e-5, "an unfrozen run moves the backbone");
+    // The heads moved: the joint grid is no longer twice the row's logit.
+    let k = 32;
+    let moved = (0..k * k)
+        .filter(|&c| f_joint[c] > -1e8)
+        .map(|c| (f_joint[c] - 2.0 * f_logits[c / k]).abs())
+        .fold(0.0f32, f32::max);
+    assert!(moved > 1e-4, "the joint heads trained ({moved})");
+
     // Re-rasterized pairs: the partner's top-1 AIR prediction, drawn in
     // orange over the base raster, through ONNX Runtime.
     run(&[
