@@ -405,13 +405,13 @@ pub fn train_air2(cfg: &Air2Config, resume: bool) -> anyhow::Result<PathBuf> {
 /// detaching its outputs instead leaves burn 0.22 an autodiff graph no
 /// backward pass frees, and the process grew by ~100 MB a step.
 fn without_backbone(model: &Air2Net, mut grads: GradientsParams) -> GradientsParams {
-    struct Drop<'a>(&'a mut GradientsParams);
-    impl burn::module::ModuleVisitor for Drop<'_> {
+    struct RemoveGrads<'a>(&'a mut GradientsParams);
+    impl burn::module::ModuleVisitor for RemoveGrads<'_> {
         fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
             let _ = self.0.remove::<D>(p.id);
         }
     }
-    model.air.visit(&mut Drop(&mut grads));
+    model.air.visit(&mut RemoveGrads(&mut grads));
     grads
 }
 

@@ -159,7 +159,7 @@ fn simulate_to_onnx_in_miniature() {
     assert!(max_diff(&air_traj, &f_traj) < 1e-4, "frozen backbone: the AIR's trajectories");
     assert!(max_diff(&air_logits, &u_logits) > 1e-5, "an unfrozen run moves the backbone");
     // The heads moved: the joint grid is no longer twice the row's logit.
-    let k = 32;
+    let k = air2_core::anchors::K;
     let moved = (0..k * k)
         .filter(|&c| f_joint[c] > -1e8)
         .map(|c| (f_joint[c] - 2.0 * f_logits[c / k]).abs())

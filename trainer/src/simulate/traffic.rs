@@ -246,9 +246,8 @@ pub struct World {
 }
 
 impl World {
-    /// Runs the 91 steps; states are recorded before each move.
-    /// Runs `steps` steps from the placement (the scenario's steps plus a
-    /// lead the caller cuts off again).
+    /// Runs `steps` steps from the placement (the scenario's 91 plus a lead
+    /// the caller cuts off again); states are recorded before each move.
     pub fn run(&mut self, rng: &mut ChaCha8Rng, steps: usize) {
         for a in self.agents.iter_mut().filter(|a| a.kind != Kind::Pedestrian && !a.parked) {
             let n = (a.path.length() / 2.0) as usize + 2;
