@@ -58,6 +58,10 @@ pub const DIFF_STEPS: usize = 5;
 pub const STOPPED_NOW_MPS: f64 = 0.5;
 /// Speed (m/s) from which progress is compared with constant velocity's.
 pub const MOVING_MPS: f64 = 2.0;
+/// Speed (m/s) from which a moving agent is fast (the progress rows by speed).
+pub const FAST_MPS: f64 = 5.0;
+/// Acceleration now (m/s²) at or below which an agent is braking.
+pub const BRAKING_MPS2: f64 = -0.5;
 
 /// Progress over the 8 s.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -376,6 +380,15 @@ pub struct FileStats {
     pub constant_velocity_error_8s_m: Option<Spread>,
     /// Over the pair agents moving at [`MOVING_MPS`] or more now.
     pub progress_over_constant_velocity: Option<Spread>,
+    /// 8 s displacement of the agents slower than [`MOVING_MPS`] now.
+    pub displacement_8s_slow_now_m: Option<Spread>,
+    /// Progress over constant velocity's of agents at [`MOVING_MPS`] up to
+    /// [`FAST_MPS`] now, and of those at [`FAST_MPS`] or more.
+    pub progress_over_constant_velocity_2_to_5: Option<Spread>,
+    pub progress_over_constant_velocity_5_up: Option<Spread>,
+    /// Progress over constant velocity's of moving agents braking now
+    /// (acceleration at or below [`BRAKING_MPS2`]).
+    pub progress_over_constant_velocity_braking: Option<Spread>,
     pub standing_still: f64,
     pub turning_left: f64,
     pub turning_right: f64,
@@ -403,6 +416,9 @@ pub fn summarize(file: String, scenes: SceneTally, obs: &[SceneObs]) -> FileStat
         .iter()
         .map(|&t| (t.name(), fraction(count(&|a| a.agent_type == t), agents.len())))
         .collect();
+    let progress_where = |f: &dyn Fn(&AgentObs) -> bool| {
+        spread(agents.iter().filter(|a| f(a)).filter_map(|a| a.outcome?.progress_over_constant_velocity))
+    };
     let classes: Vec<[Progress; 2]> =
         obs.iter().filter_map(|s| Some([s.pair[0].outcome?.progress, s.pair[1].outcome?.progress])).collect();
     FileStats {
@@ -418,6 +434,12 @@ pub fn summarize(file: String, scenes: SceneTally, obs: &[SceneObs]) -> FileStat
         displacement_8s_m: spread(outcomes.iter().map(|o| o.displacement)),
         constant_velocity_error_8s_m: spread(outcomes.iter().map(|o| o.constant_velocity_error)),
         progress_over_constant_velocity: spread(outcomes.iter().filter_map(|o| o.progress_over_constant_velocity)),
+        displacement_8s_slow_now_m: spread(
+            agents.iter().filter(|a| a.speed < MOVING_MPS).filter_map(|a| Some(a.outcome?.displacement)),
+        ),
+        progress_over_constant_velocity_2_to_5: progress_where(&|a| a.speed < FAST_MPS),
+        progress_over_constant_velocity_5_up: progress_where(&|a| a.speed >= FAST_MPS),
+        progress_over_constant_velocity_braking: progress_where(&|a| a.acceleration.is_some_and(|x| x <= BRAKING_MPS2)),
         standing_still: manoeuvre(Manoeuvre::Standing),
         turning_left: manoeuvre(Manoeuvre::Left),
         turning_right: manoeuvre(Manoeuvre::Right),
@@ -486,6 +508,10 @@ pub fn table(stats: &[FileStats]) -> String {
     row("progress at 8 s / constant velocity's (moving ≥ 2 m/s now)", &|s| {
         fmt_spread(&s.progress_over_constant_velocity, 2)
     });
+    row("… of those at 2–5 m/s now", &|s| fmt_spread(&s.progress_over_constant_velocity_2_to_5, 2));
+    row("… of those at 5 m/s or more now", &|s| fmt_spread(&s.progress_over_constant_velocity_5_up, 2));
+    row("… of those braking now (≤ −0.5 m/s²)", &|s| fmt_spread(&s.progress_over_constant_velocity_braking, 2));
+    row("8 s displacement of agents below 2 m/s now, m", &|s| fmt_spread(&s.displacement_8s_slow_now_m, 1));
     row("standing still (8 s displacement < 1 m)", &|s| fmt_frac(s.standing_still));
     row("turning left (heading +30° or more)", &|s| fmt_frac(s.turning_left));
     row("turning right (heading −30° or more)", &|s| fmt_frac(s.turning_right));
@@ -838,5 +864,40 @@ mod tests {
         assert!(md.starts_with("| statistic | `x.tfrecord` | `x.tfrecord` |\n| --- | ---: | ---: |\n"), "{md}");
         assert!(md.contains("| scenes used / skipped | 2 / 0 | 2 / 0 |"), "{md}");
         assert!(md.contains("| starting off the drawn map (no map within 5 m) | 0.25 | 0.25 |"), "{md}");
+    }
+
+    #[test]
+    fn progress_by_speed_now_and_braking_fall_in_their_own_rows() {
+        // 3 m/s now, then 6 m/s from 1 s on: 45 m where constant velocity
+        // says 24. 10 m/s straight on. Braking at 2 m/s² from 10 m/s half
+        // a second ago. 1 m/s straight on: 8 m, below 2 m/s now.
+        let speeding_up = agent(1, AgentType::Vehicle, |s| {
+            let x = if s <= 1.0 { 3.0 * s } else { 3.0 + 6.0 * (s - 1.0) };
+            (x, 0.0, 0.0, if s <= 1.0 { 3.0 } else { 6.0 })
+        });
+        let braking = agent(4, AgentType::Vehicle, |s| {
+            let t = (s + 0.5).clamp(0.0, 5.0);
+            (10.0 * (s + 0.5).min(0.0) + 10.0 * t - t * t - 4.75, 0.0, 0.0, 10.0 - 2.0 * t)
+        });
+        let b = observe(&scene(vec![braking.clone()], vec![]), 0);
+        assert!((b.acceleration.unwrap() + 2.0).abs() < 1e-4 && (b.speed - 9.0).abs() < 1e-4, "{b:?}");
+        let b = b.outcome.unwrap().progress_over_constant_velocity.unwrap();
+        assert!((b - 20.25 / 72.0).abs() < 1e-4, "{b}");
+        let s1 = scene(vec![speeding_up, straight(2, 10.0)], vec![]);
+        let s2 = scene(vec![braking, straight(3, 1.0)], vec![]);
+        let obs = [observe_scene(&s1, [0, 1]), observe_scene(&s2, [0, 1])];
+        let f = summarize("x".into(), SceneTally { used: 2, ..Default::default() }, &obs);
+        let slow = f.progress_over_constant_velocity_2_to_5.unwrap();
+        assert_eq!(slow.n, 1);
+        assert!((slow.median - 45.0 / 24.0).abs() < 1e-3, "{slow:?}");
+        let fast = f.progress_over_constant_velocity_5_up.unwrap();
+        assert_eq!(fast.n, 2, "10 m/s on, and the braking one at 9 m/s now");
+        assert!((fast.median - (1.0 + b) / 2.0).abs() < 1e-4, "{fast:?}");
+        let braking = f.progress_over_constant_velocity_braking.unwrap();
+        assert!(braking.n == 1 && (braking.median - b).abs() < 1e-9, "{braking:?}");
+        let below = f.displacement_8s_slow_now_m.unwrap();
+        assert!(below.n == 1 && (below.median - 8.0).abs() < 1e-3, "{below:?}");
+        let md = table(&[f]);
+        assert!(md.contains("| … of those at 2–5 m/s now | 1.88 (1.88 – 1.88) |"), "{md}");
     }
 }
