@@ -34,7 +34,8 @@ use air2_core::contract::{ModelKind, RasterMode};
 use air2_core::proto::air2::v1 as api;
 use air2_core::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
 use air2_metrics::{
-    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, scene_displacements, score,
+    JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, scene_displacements,
+    scene_scores, score,
 };
 
 /// Joint modes per scenario (what the challenge scores).
@@ -279,6 +280,8 @@ pub struct EvalArgs {
     /// velocity ([`worst_pictures`]), and how many.
     pub png: Option<PathBuf>,
     pub worst: usize,
+    /// Resamples of the bootstrap intervals ([`crate::bootstrap`]); 0: none.
+    pub bootstrap: usize,
 }
 
 /// A scene a command could not use, and why.
@@ -580,6 +583,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let config = MetricsConfig::default();
     let mut reports = BTreeMap::new();
     let mut order = Vec::new();
+    let mut parts = Vec::new();
     for (name, predictions) in &all {
         let path = args.out.join(format!("{name}.predictions.json"));
         std::fs::write(&path, serde_json::to_string(predictions)?)
@@ -588,11 +592,18 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         tracing::info!(method = %name, map = report.map_averaged, "scored");
         reports.insert(name.clone(), report);
         order.push(name.clone());
+        if args.bootstrap > 0 {
+            parts.push((name.clone(), scene_scores(&scenes, predictions, &config)?));
+        }
     }
+    let intervals = crate::bootstrap::bootstrap(&parts, "air2", args.bootstrap, crate::bootstrap::SEED);
     let mut metrics: BTreeMap<String, serde_json::Value> =
         reports.iter().map(|(k, v)| (k.clone(), serde_json::from_str(&v.to_json()).expect("valid JSON"))).collect();
     // Beside the methods (a key no method has): what was used and skipped.
     metrics.insert("scenes".into(), serde_json::to_value(&tally)?);
+    if let Some(b) = &intervals {
+        metrics.insert("bootstrap".into(), serde_json::to_value(b)?);
+    }
     std::fs::write(args.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
     // A pair counts for its rarest type, as the metric's breakdowns do.
     let mut pairs: BTreeMap<String, usize> = BTreeMap::new();
@@ -601,7 +612,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
             air2_metrics::pair_object_type(c.pair.map(|a| c.scene.agents[a].agent_type)).expect("a pair has agents");
         *pairs.entry(format!("TYPE_{}", t.name().to_uppercase())).or_default() += 1;
     }
-    let md = format!(
+    let mut md = format!(
         "Scenarios: `{}`; {}\nModels: `{}`.\n\n{}\nPer object type (mean over the 3, 5 and 8 s breakdowns):\n\n{}",
         args.scenarios.display(),
         tally.markdown(),
@@ -609,6 +620,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         table(&reports, &order),
         type_table(&reports, &order, &pairs)
     );
+    if let Some(b) = &intervals {
+        md += &format!("\n{}", crate::bootstrap::markdown(b));
+    }
     std::fs::write(args.out.join("metrics.md"), &md)?;
     print!("{md}");
     if let Some(dir) = &args.png {

@@ -4,6 +4,7 @@
 //! can inspect scenario files.
 
 mod anchors_cmd;
+mod bootstrap;
 mod calibrate;
 mod data;
 mod device;
@@ -148,6 +149,11 @@ enum Command {
         /// How many scenes --png draws.
         #[arg(long, default_value_t = 8, requires = "png")]
         worst: usize,
+        /// Resamples of the scored scenes (with replacement) for the
+        /// bootstrap intervals of mAP and of AIR²'s lead over each other
+        /// method; 0 leaves them out.
+        #[arg(long, default_value_t = 1000)]
+        bootstrap: usize,
     },
     /// Fit an AIR² model's joint decoding (softmax temperature, collision
     /// penalty) on validation scenes by mAP, through the server's pipeline;
@@ -299,7 +305,7 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Export { run, out } => train::export_run(&run, &out),
-        Command::Eval { input: ModelsOnScenes { models, scenarios }, out, concurrency, png, worst } => {
+        Command::Eval { input: ModelsOnScenes { models, scenarios }, out, concurrency, png, worst, bootstrap } => {
             eval::run(&eval::EvalArgs {
                 models,
                 scenarios,
@@ -307,6 +313,7 @@ fn main() -> anyhow::Result<()> {
                 concurrency: concurrency.unwrap_or(2 * air2::service::Config::cores()),
                 png,
                 worst,
+                bootstrap,
             })
         }
         Command::Calibrate {

@@ -49,6 +49,7 @@ fn eval_writes_scoreable_predictions_for_every_method() {
         let (x, y) = (&a["average_over_present_breakdowns"][k], &e["average_over_present_breakdowns"][k]);
         assert!((x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-6, "{k}: an ensemble of one model twice");
     }
+    bootstrap_agrees_with_the_scores(&metrics, &std::fs::read_to_string(out.join("metrics.md")).unwrap());
     worst_is_the_scene_air2_loses_most_on(&png, &out, &scenes);
     let md = std::fs::read_to_string(out.join("metrics.md")).unwrap();
     for method in ["const_velocity", "marginal_product", "air2", "ensemble"] {
@@ -69,6 +70,34 @@ fn eval_writes_scoreable_predictions_for_every_method() {
         let row = row.unwrap_or_else(|| panic!("no {t} row for air2: {types}"));
         assert!(row.contains(&format!("| {:.4} |", v["mAP"].as_f64().unwrap())), "{row} vs {v}");
     }
+}
+
+/// The bootstrap's full-set mAPs are the methods' scores; the ensemble of
+/// one model twice predicts what `air2` does, so on every draw the two tie:
+/// a difference of exactly 0 and never ahead. Intervals are ordered and the
+/// markdown has both tables.
+fn bootstrap_agrees_with_the_scores(metrics: &serde_json::Value, md: &str) {
+    let b = &metrics["bootstrap"];
+    assert_eq!((b["resamples"].as_u64(), b["scenes"].as_u64()), (Some(1000), Some(2)), "{b}");
+    assert_eq!(b["reference"], "air2");
+    for m in b["methods"].as_array().unwrap() {
+        let name = m["method"].as_str().unwrap();
+        let map = m["map"].as_f64().unwrap();
+        assert!((map - metrics[name]["mAP_averaged"].as_f64().unwrap()).abs() < 1e-12, "{m}");
+        assert!(m["interval"]["low"].as_f64() <= m["interval"]["high"].as_f64(), "{m}");
+    }
+    let leads = b["leads"].as_array().unwrap();
+    assert_eq!(leads.len(), 3, "air2 against the three other methods: {b}");
+    let ensemble = leads.iter().find(|l| l["over"] == "ensemble").unwrap();
+    assert_eq!(ensemble["difference"], 0.0);
+    assert_eq!((ensemble["interval"]["low"].as_f64(), ensemble["interval"]["high"].as_f64()), (Some(0.0), Some(0.0)));
+    assert_eq!(ensemble["share_ahead"], 0.0);
+    for l in leads {
+        let (over, d) = (l["over"].as_str().unwrap(), l["difference"].as_f64().unwrap());
+        let want = metrics["air2"]["mAP_averaged"].as_f64().unwrap() - metrics[over]["mAP_averaged"].as_f64().unwrap();
+        assert!((d - want).abs() < 1e-12, "{l}");
+    }
+    assert!(md.contains("| `air2` against | mAP difference |") && md.contains("| `ensemble` | +0.0000 |"), "{md}");
 }
 
 /// `--png DIR --worst 1`: DIR/worst.md names the scene with the largest

@@ -146,7 +146,7 @@ impl Accumulator {
 }
 
 /// Everything accumulated for one (object type, measurement step).
-#[derive(Default)]
+#[derive(Clone, Default)]
 struct Stats {
     min_ade: Accumulator,
     min_fde: Accumulator,
@@ -156,17 +156,85 @@ struct Stats {
     soft: Buckets,
 }
 
-/// Scores joint predictions against the scenes they were made for.
-///
-/// Every prediction entry must name a scene by `scenario_id` (scenes that no
-/// entry names are not scored) and 2 distinct agents of it with full-length
-/// tracks. As the reference oracle did, entries with fewer modes than the
-/// largest entry are padded by repeating their last mode at confidence 0.
-pub fn score(
+impl Stats {
+    /// Adds what `other` accumulated, as if its scenes had been scored here.
+    fn merge(&mut self, other: &Stats) {
+        for (mine, theirs) in [
+            (&mut self.min_ade, &other.min_ade),
+            (&mut self.min_fde, &other.min_fde),
+            (&mut self.miss_rate, &other.miss_rate),
+            (&mut self.overlap_rate, &other.overlap_rate),
+        ] {
+            mine.total += theirs.total;
+            mine.count += theirs.count;
+        }
+        for (mine, theirs) in self.hard.iter_mut().zip(&other.hard).chain(self.soft.iter_mut().zip(&other.soft)) {
+            mine.extend(theirs.clone());
+        }
+    }
+}
+
+/// Each scored entry's share of the metrics, kept apart: [`score`] sums all
+/// of them, and [`SceneScores::map_averaged`] any multiset of them, which is
+/// what a bootstrap over the scenes needs (`air2-train eval` draws one to
+/// say how far a score on a few dozen scenes can be trusted).
+pub struct SceneScores {
+    /// Per entry, in the predictions' order: its breakdown's object type and
+    /// one [`Stats`] per step configuration.
+    entries: Vec<(AgentType, Vec<Stats>)>,
+    /// The step configurations' measurement steps, in order.
+    steps: Vec<usize>,
+}
+
+impl SceneScores {
+    /// Scored entries.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// The stats of the entries at `indices` (an index may repeat: it then
+    /// counts again), by (object type, measurement step).
+    fn sum(&self, indices: impl IntoIterator<Item = usize>) -> BTreeMap<(AgentType, usize), Stats> {
+        let mut stats: BTreeMap<(AgentType, usize), Stats> = BTreeMap::new();
+        for i in indices {
+            let (object_type, per_step) = &self.entries[i];
+            for (&step, s) in self.steps.iter().zip(per_step) {
+                stats.entry((*object_type, step)).or_default().merge(s);
+            }
+        }
+        stats
+    }
+
+    /// `mAP_averaged` of the entries at `indices`, repeats counted again:
+    /// the mean mAP over the breakdowns they make present, as [`score`]
+    /// reports it for all entries.
+    pub fn map_averaged(&self, indices: impl IntoIterator<Item = usize>) -> f64 {
+        let stats = self.sum(indices);
+        MetricValues::mean(stats.values().map(|s| summarize(s).0).collect::<Vec<_>>().iter()).map
+    }
+}
+
+/// Each entry's share of the metrics [`score`] reports, with the same checks
+/// and errors: for re-aggregating over resamples of the scenes.
+pub fn scene_scores(
     scenes: &[Scene],
     predictions: &Predictions,
     config: &MetricsConfig,
-) -> Result<MetricsReport, MetricsError> {
+) -> Result<SceneScores, MetricsError> {
+    Ok(score_entries(scenes, predictions, config)?.0)
+}
+
+/// The checks and per-entry work of [`score`]; also the modes per entry
+/// after padding and the most tracks of a scored scene (for its inputs).
+fn score_entries(
+    scenes: &[Scene],
+    predictions: &Predictions,
+    config: &MetricsConfig,
+) -> Result<(SceneScores, usize, usize), MetricsError> {
     config.validate()?;
     let mut by_id = HashMap::with_capacity(scenes.len());
     for (i, s) in scenes.iter().enumerate() {
@@ -176,7 +244,7 @@ pub fn score(
     }
     let num_modes = predictions.scenarios.iter().map(|p| p.modes.len()).max().unwrap_or(0);
 
-    let mut stats: BTreeMap<(AgentType, usize), Stats> = BTreeMap::new();
+    let mut entries = Vec::with_capacity(predictions.scenarios.len());
     let mut seen: HashMap<&str, usize> = HashMap::new();
     let mut max_tracks = 0;
     for (index, entry) in predictions.scenarios.iter().enumerate() {
@@ -197,8 +265,9 @@ pub fn score(
         let object_type =
             pair_object_type(agents.iter().map(|&a| scene.agents[a].agent_type)).expect("a pair has agents");
         let joint = JointPrediction { config, tracks: &tracks, agents, modes };
+        let mut per_step = Vec::with_capacity(config.step_configurations.len());
         for step in &config.step_configurations {
-            let s = stats.entry((object_type, step.measurement_step)).or_default();
+            let mut s = Stats::default();
             let last = step.measurement_step;
             s.min_ade.add(joint.min_displacement(last, false));
             s.min_fde.add(joint.min_displacement(last, true));
@@ -208,8 +277,27 @@ pub fn score(
                 s.hard[p.bucket as usize].extend(p.hard);
                 s.soft[p.bucket as usize].extend(p.soft);
             }
+            per_step.push(s);
         }
+        entries.push((object_type, per_step));
     }
+    let steps = config.step_configurations.iter().map(|s| s.measurement_step).collect();
+    Ok((SceneScores { entries, steps }, num_modes, max_tracks))
+}
+
+/// Scores joint predictions against the scenes they were made for.
+///
+/// Every prediction entry must name a scene by `scenario_id` (scenes that no
+/// entry names are not scored) and 2 distinct agents of it with full-length
+/// tracks. As the reference oracle did, entries with fewer modes than the
+/// largest entry are padded by repeating their last mode at confidence 0.
+pub fn score(
+    scenes: &[Scene],
+    predictions: &Predictions,
+    config: &MetricsConfig,
+) -> Result<MetricsReport, MetricsError> {
+    let (scores, num_modes, max_tracks) = score_entries(scenes, predictions, config)?;
+    let stats = scores.sum(0..scores.len());
 
     let mut breakdowns = Vec::new();
     for object_type in AgentType::PREDICTED {

@@ -216,3 +216,35 @@ fn scene_displacements_are_what_score_averages() {
     let few = MetricsConfig { max_predictions: 1, ..MetricsConfig::default() };
     assert_eq!(scene_displacements(&scenes[0], &p, &few).unwrap()[2].min_fde(), Some(1.5));
 }
+
+#[test]
+fn scene_scores_resum_to_the_score_and_count_a_repeated_scene_again() {
+    let mut scenes = scenes();
+    scenes.push(scene("c", vec![agent(4, AgentType::Vehicle, 0.0, 10.0), agent(5, AgentType::Vehicle, 8.0, 10.0)]));
+    // Scene a ranks a miss above its hit; b (pedestrians) and c are right.
+    let p = Predictions {
+        scenarios: vec![
+            entry(&scenes[0], &[(5.0, 0.7), (0.0, 0.3)]),
+            entry(&scenes[1], &[(0.0, 0.9)]),
+            entry(&scenes[2], &[(0.0, 0.9)]),
+        ],
+    };
+    let config = MetricsConfig::default();
+    let whole = score(&scenes, &p, &config).unwrap();
+    let parts = scene_scores(&scenes, &p, &config).unwrap();
+    assert_eq!(parts.len(), 3);
+    assert_eq!(parts.map_averaged(0..3), whole.map_averaged);
+    // Only scene b (pedestrians): its breakdowns alone, all right.
+    assert_eq!(parts.map_averaged([1]), 1.0);
+    // a, b, c, a: the same as scoring a copy of a under another id.
+    let mut copy = scenes[0].clone();
+    copy.scenario_id = "a again".into();
+    let mut copy_entry = p.scenarios[0].clone();
+    copy_entry.scenario_id = copy.scenario_id.clone();
+    scenes.push(copy);
+    let mut tripled = p.clone();
+    tripled.scenarios.push(copy_entry);
+    let expected = score(&scenes, &tripled, &config).unwrap().map_averaged;
+    assert_ne!(expected, whole.map_averaged, "the repeat changes the score");
+    assert_eq!(parts.map_averaged([0, 1, 2, 0]), expected);
+}
