@@ -7,7 +7,8 @@
 //! the difference between two methods is paired: it moves only where their
 //! predictions of the drawn scenes differ. A draw's mAP is `mAP_averaged`
 //! over the breakdowns its scenes make present, as the metric reports it
-//! (`air2_metrics::SceneScores`). The 2.5th and 97.5th percentiles of the
+//! (`air2_metrics::SceneScores`), and so is its overlap rate (lower is
+//! better: the most confident mode runs into another road user). The 2.5th and 97.5th percentiles of the
 //! draws bound the 95% interval. On real-dev-62, whose cyclist breakdowns
 //! rest on one pair, that pair is in about 63% of the draws and its three
 //! breakdowns with it: the width shows how much of a headline it carries.
@@ -16,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use air2_metrics::SceneScores;
+use air2_metrics::{MetricValues, SceneScores};
 
 use crate::stats::percentile;
 
@@ -37,22 +38,29 @@ impl Interval {
     }
 }
 
-/// One method's mAP over all scored scenes and its interval.
+/// One method's mAP and overlap rate over all scored scenes, and their
+/// intervals.
 #[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct MethodMap {
+pub struct MethodScores {
     pub method: String,
     pub map: f64,
-    pub interval: Interval,
+    pub map_interval: Interval,
+    pub overlap_rate: f64,
+    pub overlap_rate_interval: Interval,
 }
 
-/// The reference method's mAP minus another's, its interval, and the share
-/// of draws in which the reference scored higher.
+/// The reference method's mAP and overlap rate minus another's, their
+/// intervals, the share of draws in which the reference's mAP is higher,
+/// and the share in which its overlap rate is no higher.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Lead {
     pub over: String,
-    pub difference: f64,
-    pub interval: Interval,
+    pub map_difference: f64,
+    pub map_interval: Interval,
     pub share_ahead: f64,
+    pub overlap_rate_difference: f64,
+    pub overlap_rate_interval: Interval,
+    pub share_overlap_no_higher: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -61,14 +69,14 @@ pub struct Bootstrap {
     pub seed: u64,
     pub scenes: usize,
     pub reference: String,
-    pub methods: Vec<MethodMap>,
+    pub methods: Vec<MethodScores>,
     pub leads: Vec<Lead>,
 }
 
 /// Draws `resamples` resamples of the scenes behind `scores` (every method
 /// scored on the same scenes, in the same order) and summarises each
-/// method's mAP and `reference`'s lead over each other method. None without
-/// resamples or scenes.
+/// method's mAP and overlap rate and `reference`'s lead over each other
+/// method. None without resamples, scenes or `reference`.
 pub fn bootstrap(scores: &[(String, SceneScores)], reference: &str, resamples: usize, seed: u64) -> Option<Bootstrap> {
     let n = scores.first()?.1.len();
     if resamples == 0 || n == 0 {
@@ -78,32 +86,47 @@ pub fn bootstrap(scores: &[(String, SceneScores)], reference: &str, resamples: u
     let r = scores.iter().position(|(name, _)| name == reference)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     // draws[method][resample]
-    let mut draws = vec![Vec::with_capacity(resamples); scores.len()];
+    let mut draws: Vec<Vec<MetricValues>> = vec![Vec::with_capacity(resamples); scores.len()];
     let mut indices = vec![0; n];
     for _ in 0..resamples {
         for i in indices.iter_mut() {
             *i = rng.random_range(0..n);
         }
         for (d, (_, s)) in draws.iter_mut().zip(scores) {
-            d.push(s.map_averaged(indices.iter().copied()));
+            d.push(s.average(indices.iter().copied()));
         }
     }
-    let full: Vec<f64> = scores.iter().map(|(_, s)| s.map_averaged(0..n)).collect();
+    let full: Vec<MetricValues> = scores.iter().map(|(_, s)| s.average(0..n)).collect();
+    let of = |d: &[MetricValues], f: fn(&MetricValues) -> f64| Interval::of(d.iter().map(f).collect());
     let methods = scores
         .iter()
         .zip(&draws)
         .zip(&full)
-        .map(|(((name, _), d), &map)| MethodMap { method: name.clone(), map, interval: Interval::of(d.clone()) })
+        .map(|(((name, _), d), all)| MethodScores {
+            method: name.clone(),
+            map: all.map,
+            map_interval: of(d, |m| m.map),
+            overlap_rate: all.overlap_rate,
+            overlap_rate_interval: of(d, |m| m.overlap_rate),
+        })
         .collect();
     let leads = (0..scores.len())
         .filter(|&m| m != r)
         .map(|m| {
-            let diff: Vec<f64> = draws[r].iter().zip(&draws[m]).map(|(a, b)| a - b).collect();
+            let diff = |f: fn(&MetricValues) -> f64| -> Vec<f64> {
+                draws[r].iter().zip(&draws[m]).map(|(a, b)| f(a) - f(b)).collect()
+            };
+            let share =
+                |d: &[f64], keep: fn(f64) -> bool| d.iter().filter(|&&x| keep(x)).count() as f64 / resamples as f64;
+            let (map, overlap) = (diff(|v| v.map), diff(|v| v.overlap_rate));
             Lead {
                 over: scores[m].0.clone(),
-                difference: full[r] - full[m],
-                share_ahead: diff.iter().filter(|&&d| d > 0.0).count() as f64 / resamples as f64,
-                interval: Interval::of(diff),
+                map_difference: full[r].map - full[m].map,
+                share_ahead: share(&map, |x| x > 0.0),
+                map_interval: Interval::of(map),
+                overlap_rate_difference: full[r].overlap_rate - full[m].overlap_rate,
+                share_overlap_no_higher: share(&overlap, |x| x <= 0.0),
+                overlap_rate_interval: Interval::of(overlap),
             }
         })
         .collect();
@@ -112,26 +135,38 @@ pub fn bootstrap(scores: &[(String, SceneScores)], reference: &str, resamples: u
 
 /// The two markdown tables `eval` prints under its metrics.
 pub fn markdown(b: &Bootstrap) -> String {
+    let range = |i: &Interval| format!("{:.4} – {:.4}", i.low, i.high);
+    let signed = |i: &Interval| format!("{:+.4} – {:+.4}", i.low, i.high);
     let mut md = format!(
         "Bootstrap over the {} scored scenes ({} resamples with replacement, seed {:#x}; 95% intervals):\n\n\
-         | method | mAP | 95% interval |\n| --- | ---: | ---: |\n",
+         | method | mAP | 95% interval | overlap rate | 95% interval |\n| --- | ---: | ---: | ---: | ---: |\n",
         b.scenes, b.resamples, b.seed
     );
     for m in &b.methods {
-        md += &format!("| `{}` | {:.4} | {:.4} – {:.4} |\n", m.method, m.map, m.interval.low, m.interval.high);
+        md += &format!(
+            "| `{}` | {:.4} | {} | {:.4} | {} |\n",
+            m.method,
+            m.map,
+            range(&m.map_interval),
+            m.overlap_rate,
+            range(&m.overlap_rate_interval)
+        );
     }
     md += &format!(
-        "\n| `{}` against | mAP difference | 95% interval | resamples where `{}` is higher |\n| --- | ---: | ---: | ---: |\n",
-        b.reference, b.reference
+        "\n| `{0}` against | mAP difference | 95% interval | `{0}` higher | overlap-rate difference | 95% interval | `{0}` no higher |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        b.reference
     );
     for l in &b.leads {
         md += &format!(
-            "| `{}` | {:+.4} | {:+.4} – {:+.4} | {:.1}% |\n",
+            "| `{}` | {:+.4} | {} | {:.1}% | {:+.4} | {} | {:.1}% |\n",
             l.over,
-            l.difference,
-            l.interval.low,
-            l.interval.high,
-            100.0 * l.share_ahead
+            l.map_difference,
+            signed(&l.map_interval),
+            100.0 * l.share_ahead,
+            l.overlap_rate_difference,
+            signed(&l.overlap_rate_interval),
+            100.0 * l.share_overlap_no_higher
         );
     }
     md

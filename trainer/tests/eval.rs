@@ -74,28 +74,35 @@ fn eval_writes_scoreable_predictions_for_every_method() {
 
 /// The bootstrap's full-set mAPs are the methods' scores; the ensemble of
 /// one model twice predicts what `air2` does, so on every draw the two tie:
-/// a difference of exactly 0 and never ahead. Intervals are ordered and the
+/// differences of exactly 0, never ahead in mAP, never above in overlap. Intervals are ordered and the
 /// markdown has both tables.
 fn bootstrap_agrees_with_the_scores(metrics: &serde_json::Value, md: &str) {
     let b = &metrics["bootstrap"];
     assert_eq!((b["resamples"].as_u64(), b["scenes"].as_u64()), (Some(1000), Some(2)), "{b}");
     assert_eq!(b["reference"], "air2");
+    let average = |name: &str, key: &str| metrics[name]["average_over_present_breakdowns"][key].as_f64().unwrap();
     for m in b["methods"].as_array().unwrap() {
         let name = m["method"].as_str().unwrap();
-        let map = m["map"].as_f64().unwrap();
-        assert!((map - metrics[name]["mAP_averaged"].as_f64().unwrap()).abs() < 1e-12, "{m}");
-        assert!(m["interval"]["low"].as_f64() <= m["interval"]["high"].as_f64(), "{m}");
+        assert!((m["map"].as_f64().unwrap() - metrics[name]["mAP_averaged"].as_f64().unwrap()).abs() < 1e-12, "{m}");
+        assert!((m["overlap_rate"].as_f64().unwrap() - average(name, "OverlapRate")).abs() < 1e-12, "{m}");
+        for i in ["map_interval", "overlap_rate_interval"] {
+            assert!(m[i]["low"].as_f64() <= m[i]["high"].as_f64(), "{m}");
+        }
     }
     let leads = b["leads"].as_array().unwrap();
     assert_eq!(leads.len(), 3, "air2 against the three other methods: {b}");
     let ensemble = leads.iter().find(|l| l["over"] == "ensemble").unwrap();
-    assert_eq!(ensemble["difference"], 0.0);
-    assert_eq!((ensemble["interval"]["low"].as_f64(), ensemble["interval"]["high"].as_f64()), (Some(0.0), Some(0.0)));
-    assert_eq!(ensemble["share_ahead"], 0.0);
+    for (d, i) in [("map_difference", "map_interval"), ("overlap_rate_difference", "overlap_rate_interval")] {
+        assert_eq!(ensemble[d], 0.0, "{ensemble}");
+        assert_eq!((ensemble[i]["low"].as_f64(), ensemble[i]["high"].as_f64()), (Some(0.0), Some(0.0)), "{ensemble}");
+    }
+    assert_eq!((&ensemble["share_ahead"], &ensemble["share_overlap_no_higher"]), (&0.0.into(), &1.0.into()));
     for l in leads {
-        let (over, d) = (l["over"].as_str().unwrap(), l["difference"].as_f64().unwrap());
+        let over = l["over"].as_str().unwrap();
         let want = metrics["air2"]["mAP_averaged"].as_f64().unwrap() - metrics[over]["mAP_averaged"].as_f64().unwrap();
-        assert!((d - want).abs() < 1e-12, "{l}");
+        assert!((l["map_difference"].as_f64().unwrap() - want).abs() < 1e-12, "{l}");
+        let want = average("air2", "OverlapRate") - average(over, "OverlapRate");
+        assert!((l["overlap_rate_difference"].as_f64().unwrap() - want).abs() < 1e-12, "{l}");
     }
     assert!(md.contains("| `air2` against | mAP difference |") && md.contains("| `ensemble` | +0.0000 |"), "{md}");
 }

@@ -209,12 +209,17 @@ impl SceneScores {
         stats
     }
 
-    /// `mAP_averaged` of the entries at `indices`, repeats counted again:
-    /// the mean mAP over the breakdowns they make present, as [`score`]
-    /// reports it for all entries.
-    pub fn map_averaged(&self, indices: impl IntoIterator<Item = usize>) -> f64 {
+    /// The metrics of the entries at `indices`, repeats counted again,
+    /// averaged over the breakdowns they make present: what [`score`]
+    /// reports as `average_over_present_breakdowns` for all entries.
+    pub fn average(&self, indices: impl IntoIterator<Item = usize>) -> MetricValues {
         let stats = self.sum(indices);
-        MetricValues::mean(stats.values().map(|s| summarize(s).0).collect::<Vec<_>>().iter()).map
+        MetricValues::mean(stats.values().map(|s| summarize(s).0).collect::<Vec<_>>().iter())
+    }
+
+    /// `mAP_averaged` of the entries at `indices` ([`SceneScores::average`]'s mAP).
+    pub fn map_averaged(&self, indices: impl IntoIterator<Item = usize>) -> f64 {
+        self.average(indices).map
     }
 }
 

@@ -234,6 +234,7 @@ fn scene_scores_resum_to_the_score_and_count_a_repeated_scene_again() {
     let parts = scene_scores(&scenes, &p, &config).unwrap();
     assert_eq!(parts.len(), 3);
     assert_eq!(parts.map_averaged(0..3), whole.map_averaged);
+    assert_eq!(parts.average(0..3), whole.average_over_present_breakdowns);
     // Only scene b (pedestrians): its breakdowns alone, all right.
     assert_eq!(parts.map_averaged([1]), 1.0);
     // a, b, c, a: the same as scoring a copy of a under another id.
@@ -244,7 +245,8 @@ fn scene_scores_resum_to_the_score_and_count_a_repeated_scene_again() {
     scenes.push(copy);
     let mut tripled = p.clone();
     tripled.scenarios.push(copy_entry);
-    let expected = score(&scenes, &tripled, &config).unwrap().map_averaged;
-    assert_ne!(expected, whole.map_averaged, "the repeat changes the score");
-    assert_eq!(parts.map_averaged([0, 1, 2, 0]), expected);
+    let expected = score(&scenes, &tripled, &config).unwrap();
+    assert_ne!(expected.map_averaged, whole.map_averaged, "the repeat changes the score");
+    assert_eq!(parts.map_averaged([0, 1, 2, 0]), expected.map_averaged);
+    assert_eq!(parts.average([0, 1, 2, 0]), expected.average_over_present_breakdowns);
 }
