@@ -64,19 +64,27 @@ fn simulate_to_onnx_in_miniature() {
     )
     .unwrap();
     let straight = run(&["train-air", "--config", &d("straight.toml")]);
-    let answer = |path: &str| {
+    let outputs_of = |path: &str, air2: bool| {
         let bytes = std::fs::read(path.trim()).unwrap();
         let mut s = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
-        let out = s
-            .run(ort::inputs![
-                io::IMAGE => ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.25f32; 3 * h * w])).unwrap(),
-                io::FEATURES => ort::value::Tensor::from_array(([1usize, meta.features.len()], vec![0.1f32; meta.features.len()])).unwrap(),
-                io::AGENT_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
+        let n = meta.features.len();
+        let image = ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.3f32; 3 * h * w])).unwrap();
+        let features = ort::value::Tensor::from_array(([1usize, n], vec![0.2f32; n])).unwrap();
+        let agent_type = ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap();
+        let out = if air2 {
+            s.run(ort::inputs![
+                io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type,
+                io::PARTNER_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
+                io::PAIR_KIND => ort::value::Tensor::from_array(([1usize, 4], vec![1.0f32, 0.0, 0.0, 0.0])).unwrap(),
             ])
-            .unwrap();
-        out[io::LOGITS].try_extract_tensor::<f32>().unwrap().1.to_vec()
+        } else {
+            s.run(ort::inputs![io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type])
+        }
+        .unwrap();
+        let get = |k: &str| out[k].try_extract_tensor::<f32>().unwrap().1.to_vec();
+        (get(io::LOGITS), get(io::TRAJECTORIES), if air2 { get(io::JOINT_LOGITS) } else { Vec::new() })
     };
-    assert_eq!(answer(&model_path), answer(&straight), "resume is exact");
+    assert_eq!(outputs_of(&model_path, false), outputs_of(&straight, false), "resume is exact");
 
     // export re-writes the same model from the run folder.
     run(&["export", "--run", &d("run"), "--out", &d("again.onnx")]);
@@ -131,26 +139,6 @@ fn simulate_to_onnx_in_miniature() {
     )
     .unwrap();
     let frozen_path = run(&["train-air2", "--config", &d("frozen.toml")]);
-    let outputs_of = |path: &str, air2: bool| {
-        let bytes = std::fs::read(path.trim()).unwrap();
-        let mut s = air2::runtime::session_from_memory(&bytes, &air2::runtime::SessionOptions::default()).unwrap();
-        let n = meta.features.len();
-        let image = ort::value::Tensor::from_array(([1usize, 3, h, w], vec![0.3f32; 3 * h * w])).unwrap();
-        let features = ort::value::Tensor::from_array(([1usize, n], vec![0.2f32; n])).unwrap();
-        let agent_type = ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap();
-        let out = if air2 {
-            s.run(ort::inputs![
-                io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type,
-                io::PARTNER_TYPE => ort::value::Tensor::from_array(([1usize, 3], vec![1.0f32, 0.0, 0.0])).unwrap(),
-                io::PAIR_KIND => ort::value::Tensor::from_array(([1usize, 4], vec![1.0f32, 0.0, 0.0, 0.0])).unwrap(),
-            ])
-        } else {
-            s.run(ort::inputs![io::IMAGE => image, io::FEATURES => features, io::AGENT_TYPE => agent_type])
-        }
-        .unwrap();
-        let get = |k: &str| out[k].try_extract_tensor::<f32>().unwrap().1.to_vec();
-        (get(io::LOGITS), get(io::TRAJECTORIES), if air2 { get(io::JOINT_LOGITS) } else { Vec::new() })
-    };
     let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     let (air_logits, air_traj, _) = outputs_of(&model_path, false);
     let (f_logits, f_traj, f_joint) = outputs_of(&frozen_path, true);
