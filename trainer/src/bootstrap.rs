@@ -8,8 +8,8 @@
 //! predictions of the drawn scenes differ. A draw's mAP is `mAP_averaged`
 //! over the breakdowns its scenes make present, as the metric reports it
 //! (`air2_metrics::SceneScores`), and so is its overlap rate (lower is
-//! better: the most confident mode runs into another road user). The 2.5th and 97.5th percentiles of the
-//! draws bound the 95% interval. On real-dev-62, whose cyclist breakdowns
+//! better: the most confident mode runs into another road user). The 2.5th
+//! and 97.5th percentiles of the draws bound the 95% interval. On real-dev-62, whose cyclist breakdowns
 //! rest on one pair, that pair is in about 63% of the draws and its three
 //! breakdowns with it: the width shows how much of a headline it carries.
 

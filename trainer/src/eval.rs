@@ -35,7 +35,7 @@ use air2_core::proto::air2::v1 as api;
 use air2_core::scene::{FUTURE_STEPS, Limits, STEP_SECONDS, Scene, State};
 use air2_metrics::{
     JointMode, MetricValues, MetricsConfig, MetricsReport, Predictions, ScenarioPrediction, scene_displacements,
-    scene_scores, score,
+    score_by_scene,
 };
 
 /// Joint modes per scenario (what the challenge scores).
@@ -588,13 +588,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         let path = args.out.join(format!("{name}.predictions.json"));
         std::fs::write(&path, serde_json::to_string(predictions)?)
             .with_context(|| format!("writing {}", path.display()))?;
-        let report = score(&scenes, predictions, &config).with_context(|| format!("scoring {name}"))?;
+        let (report, by_scene) =
+            score_by_scene(&scenes, predictions, &config).with_context(|| format!("scoring {name}"))?;
         tracing::info!(method = %name, map = report.map_averaged, "scored");
         reports.insert(name.clone(), report);
         order.push(name.clone());
-        if args.bootstrap > 0 {
-            parts.push((name.clone(), scene_scores(&scenes, predictions, &config)?));
-        }
+        parts.push((name.clone(), by_scene));
     }
     let intervals = crate::bootstrap::bootstrap(&parts, "air2", args.bootstrap, crate::bootstrap::SEED);
     let mut metrics: BTreeMap<String, serde_json::Value> =

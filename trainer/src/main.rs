@@ -150,8 +150,8 @@ enum Command {
         #[arg(long, default_value_t = 8, requires = "png")]
         worst: usize,
         /// Resamples of the scored scenes (with replacement) for the
-        /// bootstrap intervals of mAP and of AIR²'s lead over each other
-        /// method; 0 leaves them out.
+        /// bootstrap intervals of each method's mAP and overlap rate and of
+        /// AIR²'s difference from each other method; 0 leaves them out.
         #[arg(long, default_value_t = 1000)]
         bootstrap: usize,
     },

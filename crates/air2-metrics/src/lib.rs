@@ -175,7 +175,7 @@ impl Stats {
 }
 
 /// Each scored entry's share of the metrics, kept apart: [`score`] sums all
-/// of them, and [`SceneScores::map_averaged`] any multiset of them, which is
+/// of them, and [`SceneScores::average`] any multiset of them, which is
 /// what a bootstrap over the scenes needs (`air2-train eval` draws one to
 /// say how far a score on a few dozen scenes can be trusted).
 pub struct SceneScores {
@@ -221,16 +221,6 @@ impl SceneScores {
     pub fn map_averaged(&self, indices: impl IntoIterator<Item = usize>) -> f64 {
         self.average(indices).map
     }
-}
-
-/// Each entry's share of the metrics [`score`] reports, with the same checks
-/// and errors: for re-aggregating over resamples of the scenes.
-pub fn scene_scores(
-    scenes: &[Scene],
-    predictions: &Predictions,
-    config: &MetricsConfig,
-) -> Result<SceneScores, MetricsError> {
-    Ok(score_entries(scenes, predictions, config)?.0)
 }
 
 /// The checks and per-entry work of [`score`]; also the modes per entry
@@ -301,6 +291,16 @@ pub fn score(
     predictions: &Predictions,
     config: &MetricsConfig,
 ) -> Result<MetricsReport, MetricsError> {
+    Ok(score_by_scene(scenes, predictions, config)?.0)
+}
+
+/// [`score`]'s report, and each entry's share of it, from one pass over the
+/// entries: for re-aggregating over resamples of the scenes.
+pub fn score_by_scene(
+    scenes: &[Scene],
+    predictions: &Predictions,
+    config: &MetricsConfig,
+) -> Result<(MetricsReport, SceneScores), MetricsError> {
     let (scores, num_modes, max_tracks) = score_entries(scenes, predictions, config)?;
     let stats = scores.sum(0..scores.len());
 
@@ -338,7 +338,7 @@ pub fn score(
             })
             .collect(),
     };
-    Ok(MetricsReport::new(breakdowns, &horizons, config.to_text(), inputs))
+    Ok((MetricsReport::new(breakdowns, &horizons, config.to_text(), inputs), scores))
 }
 
 /// One scene's displacement errors at one measurement step, mode by mode:

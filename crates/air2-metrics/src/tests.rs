@@ -231,7 +231,8 @@ fn scene_scores_resum_to_the_score_and_count_a_repeated_scene_again() {
     };
     let config = MetricsConfig::default();
     let whole = score(&scenes, &p, &config).unwrap();
-    let parts = scene_scores(&scenes, &p, &config).unwrap();
+    let (report, parts) = score_by_scene(&scenes, &p, &config).unwrap();
+    assert_eq!(report, whole);
     assert_eq!(parts.len(), 3);
     assert_eq!(parts.map_averaged(0..3), whole.map_averaged);
     assert_eq!(parts.average(0..3), whole.average_over_present_breakdowns);
